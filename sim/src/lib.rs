@@ -4,6 +4,7 @@
 //! * [`servo`]: a Dynamixel in position mode (PID/compliance -> duty -> DC motor line).
 //! * [`robot`]: [`SimRobot`], the world (robot, ground, ball), IMU and foot-pad models,
 //!   simulated time; implements [`marta_runtime::boundary::Robot`].
+//! * [`env`]: the kick-imitation environment (thesis 4.6) used for training.
 //! * [`virtual_bus`]: virtual servo buses, UM7 and foot boards on ptys, backed by the simulator.
 //!
 //! Frames: z up, x forward, y left, SI units. The project's math is nalgebra; rapier's
@@ -11,6 +12,7 @@
 #![deny(missing_docs)]
 
 pub mod convert;
+pub mod env;
 pub mod model;
 pub mod motion;
 pub mod robot;

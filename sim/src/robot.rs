@@ -112,6 +112,8 @@ pub struct SimConfig {
     pub ball: bool,
     /// Ball centre ahead (+x) of the right ankle, m.
     pub ball_ahead_m: f64,
+    /// Put the ball at this world (x, y) instead (e.g. where a reference motion has it).
+    pub ball_at_m: Option<[f64; 2]>,
     /// Multiplies every servo's stall torque (1 = datasheet).
     pub torque_scale: f64,
     /// rapier solver iterations (TGS substeps) per step.
@@ -134,6 +136,7 @@ impl Default for SimConfig {
             ground_friction: 0.9,
             ball: true,
             ball_ahead_m: 0.30,
+            ball_at_m: None,
             torque_scale: 1.0,
             // One TGS substep with 8 PGS iterations: measured on Marta standing (1 ms
             // step) 16.6k steps/s with motor torque within 6 % of the servo model, against
@@ -421,7 +424,10 @@ impl SimRobot {
                 .find(|j| j.name == "RightAnkleRoll")
                 .map(|j| poses[j.child].translation.vector)
                 .unwrap_or_else(Vector3::zeros);
-            let at = Vector3::new(ankle.x + sim.ball_ahead_m, ankle.y, BALL_RADIUS_M + 0.0005);
+            let at = match sim.ball_at_m {
+                Some([x, y]) => Vector3::new(x, y, BALL_RADIUS_M + 0.0005),
+                None => Vector3::new(ankle.x + sim.ball_ahead_m, ankle.y, BALL_RADIUS_M + 0.0005),
+            };
             let b = world.bodies.insert(
                 RigidBodyBuilder::dynamic()
                     .translation(vec_to_rapier(&at))
@@ -495,6 +501,43 @@ impl SimRobot {
     /// World linear velocity of a link's CoM, m/s.
     pub fn link_velocity(&self, link: usize) -> Vector3<f64> {
         vec_from_rapier(self.world.bodies[self.bodies[link]].linvel())
+    }
+
+    /// World angular velocity of a link, rad/s.
+    pub fn link_angvel(&self, link: usize) -> Vector3<f64> {
+        vec_from_rapier(self.world.bodies[self.bodies[link]].angvel())
+    }
+
+    /// Set every link's velocity (linear of its CoM and angular, world frame), e.g. to
+    /// start from a moving reference state. `linvel` and `angvel` are per link.
+    pub fn set_link_velocities(&mut self, linvel: &[Vector3<f64>], angvel: &[Vector3<f64>]) {
+        for ((h, v), w) in self.bodies.iter().zip(linvel).zip(angvel) {
+            let b = &mut self.world.bodies[*h];
+            b.set_linvel(vec_to_rapier(v), true);
+            b.set_angvel(vec_to_rapier(w), true);
+        }
+        self.imu_prev_vel = self.imu_point_velocity();
+    }
+
+    /// Distance between a link's colliders and the ball, m (0 when touching); `None`
+    /// without a ball or colliders on the link.
+    pub fn ball_distance(&self, link: usize) -> Option<f64> {
+        let ball = &self.world.bodies[self.ball?];
+        let bc = &self.world.colliders[*ball.colliders().first()?];
+        self.world.bodies[self.bodies[link]]
+            .colliders()
+            .iter()
+            .filter_map(|&h| {
+                let c = &self.world.colliders[h];
+                rapier3d::parry::query::distance(c.position(), c.shape(), bc.position(), bc.shape()).ok()
+            })
+            .map(|d| f64::from(d.distance))
+            .reduce(f64::min)
+    }
+
+    /// Change where [`SimConfig::ball_at_m`] puts the ball at the next reset.
+    pub fn set_ball_at(&mut self, at: Option<[f64; 2]>) {
+        self.sim.ball_at_m = at;
     }
 
     /// World poses of all links.
