@@ -36,7 +36,7 @@ use crate::motion::keypoints::{Keypoint, KeypointFrame, MartaPoints, KEYPOINT_CO
 use crate::motion::reference::{ReferenceMotion, ReferenceSample};
 use crate::{SimConfig, SimError, SimRobot};
 pub use reward::{BodyState, Compare, GoalState, Preset, RewardSpec, RewardTerms, TERM_COUNT, TERM_NAMES};
-pub use vec::VecKickEnv;
+pub use vec::{VecBuffers, VecKickEnv};
 
 /// Number of links of Marta's tree (one per joint plus the pelvis).
 pub const LINK_COUNT: usize = JOINT_COUNT + 1;
@@ -309,6 +309,11 @@ impl KickEnv {
     /// The simulated robot (e.g. for plots and tests).
     pub fn robot(&self) -> &SimRobot {
         &self.robot
+    }
+
+    /// The simulated robot, mutable (disturbances, torque off in tests).
+    pub fn robot_mut(&mut self) -> &mut SimRobot {
+        &mut self.robot
     }
 
     /// The last step's information.

@@ -1,0 +1,269 @@
+//! The kick-imitation environment: reward terms, reference-state initialisation,
+//! termination, timeout, determinism, and vector == single.
+
+use std::sync::Arc;
+
+use marta_config::JOINT_COUNT;
+use marta_runtime::boundary::Robot;
+use marta_runtime::contract::{ActionMap, ACTION_SIZE, OBS_SIZE};
+use marta_sim::env::reward::{reward, GoalState, Preset, TERM_NAMES};
+use marta_sim::env::{reference_state, Compare, EnvConfig, KickEnv, VecKickEnv, CRITIC_SIZE};
+use marta_sim::model::RobotModel;
+use marta_sim::motion::reference::ReferenceMotion;
+use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
+
+fn root() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn setup() -> (Arc<marta_config::config::RobotConfig>, Arc<ReferenceMotion>) {
+    let cfg = marta_config::config::load(root().join("firmware-config/marta.toml")).expect("config");
+    let reference = ReferenceMotion::load(&root().join("sim/data/motion/kick_ref.json")).expect("reference");
+    (Arc::new(cfg), Arc::new(reference))
+}
+
+#[test]
+fn every_term_is_one_at_the_reference_and_falls_with_the_error() {
+    let (cfg, reference) = setup();
+    let model = RobotModel::new(&cfg).unwrap();
+    let torso = model.link_index("torso").unwrap();
+    for preset in Preset::ALL {
+        let spec = preset.spec(&cfg);
+        for t in [0.1, 0.5, 0.633, 1.2] {
+            let r = reference_state(&model, &reference, spec.compare, torso, t);
+            // The goal term is 1 after a hit (the thesis's rule); the other five at zero error.
+            let goal = GoalState {
+                ball_start: Point3::new(0.2, 0.0, 0.11),
+                hit: true,
+            };
+            let at = reward(&spec, &r, &r, &goal);
+            for (name, v) in TERM_NAMES.iter().zip(at.values()) {
+                assert_eq!(v, 1.0, "{} {name} at t={t}", preset.name());
+            }
+            let wsum: f64 = spec.weights.values().iter().sum();
+            assert!((at.total - wsum).abs() < 1e-12);
+
+            // Each error, growing, lowers its term (the goal's own test is below).
+            let mut last = [1.0; 6];
+            for k in 1..=4 {
+                let e = 0.05 * k as f64;
+                let mut s = r.clone();
+                for j in 0..JOINT_COUNT {
+                    s.q[j] += e;
+                    s.qd[j] += 10.0 * e;
+                }
+                for p in s.points.iter_mut() {
+                    *p += Vector3::new(e, 0.0, 0.0);
+                }
+                for v in s.point_vels.iter_mut() {
+                    *v += Vector3::new(10.0 * e, 0.0, 0.0);
+                }
+                s.chest = UnitQuaternion::from_euler_angles(e, 0.0, 0.0) * s.chest;
+                s.root = Translation3::new(e, 0.0, 0.0) * s.root;
+                s.com_vel += Vector3::new(e, 0.0, 0.0);
+                let miss = GoalState { hit: false, ..goal };
+                let got = reward(&spec, &s, &r, &miss).values();
+                for i in 0..5 {
+                    assert!(
+                        got[i] < last[i] && got[i] > 0.0,
+                        "{} {} at error {e}: {} then {}",
+                        preset.name(),
+                        TERM_NAMES[i],
+                        last[i],
+                        got[i]
+                    );
+                }
+                last = got;
+            }
+        }
+    }
+}
+
+#[test]
+fn goal_term_grows_as_the_toe_nears_the_ball() {
+    let (cfg, reference) = setup();
+    let model = RobotModel::new(&cfg).unwrap();
+    let torso = model.link_index("torso").unwrap();
+    let spec = Preset::Exp01.spec(&cfg);
+    let r = reference_state(&model, &reference, Compare::Angles, torso, 0.3);
+    let toe = r.points[marta_sim::motion::keypoints::Keypoint::RightToe.index()];
+    let mut last = 0.0;
+    for d in [0.5, 0.3, 0.1, 0.0] {
+        let goal = GoalState {
+            ball_start: toe + Vector3::new(d, 0.0, 0.0),
+            hit: false,
+        };
+        let g = reward(&spec, &r, &r, &goal).goal;
+        assert!(g > last, "goal {g} at {d} m");
+        last = g;
+    }
+    assert_eq!(last, 1.0);
+}
+
+#[test]
+fn rsi_starts_at_the_reference_pose_and_velocities() {
+    let (cfg, reference) = setup();
+    let ec = EnvConfig {
+        sim: marta_sim::SimConfig::noiseless(),
+        ..EnvConfig::default()
+    };
+    let mut env = KickEnv::new(cfg.clone(), reference.clone(), ec).unwrap();
+    let (mut a, mut c) = ([0f32; OBS_SIZE], [0f32; CRITIC_SIZE]);
+    let mut starts = Vec::new();
+    for seed in 0..6 {
+        env.reset_into(Some(seed), &mut a, &mut c);
+        let t0 = env.last_info().reference_time_s;
+        starts.push(t0);
+        assert!((0.0..reference.duration_s()).contains(&t0));
+        let s = reference.sample(t0);
+        for j in 0..JOINT_COUNT {
+            let st = env.robot().joint_state(j);
+            let q = s.q[j].clamp(cfg.joints[j].min_rad, cfg.joints[j].max_rad);
+            assert!((st.angle - q).abs() < 1e-4, "joint {j} angle {} vs {q}", st.angle);
+            assert!(
+                (st.velocity - s.qd[j]).abs() < 1e-2 * (1.0 + s.qd[j].abs()),
+                "joint {} velocity {} vs reference {}",
+                cfg.joints[j].name,
+                st.velocity,
+                s.qd[j]
+            );
+        }
+        // The critic's reference-angle errors are ~0 at the start.
+        assert!(c[..JOINT_COUNT].iter().all(|e| e.abs() < 1e-3));
+    }
+    starts.sort_by(f64::total_cmp);
+    starts.dedup();
+    assert_eq!(starts.len(), 6, "RSI draws different start times per seed");
+}
+
+#[test]
+fn a_fall_terminates_and_the_timeout_truncates() {
+    let (cfg, reference) = setup();
+    // Torque off (the robot collapses): a fall link drops and the episode terminates.
+    let mut env = KickEnv::new(cfg.clone(), reference.clone(), EnvConfig::default()).unwrap();
+    let (mut a, mut c) = ([0f32; OBS_SIZE], [0f32; CRITIC_SIZE]);
+    env.reset_into(Some(3), &mut a, &mut c);
+    env.robot_mut().enable(false).unwrap();
+    let mut steps = 0;
+    // NaN actions are held at the last safe targets by the guard (and the torque is off).
+    let limp = [f32::NAN; ACTION_SIZE];
+    let info = loop {
+        let i = env.step_into(&limp, &mut a, &mut c);
+        steps += 1;
+        if i.terminated || i.truncated {
+            break i;
+        }
+        assert!(steps < 1000);
+    };
+    assert!(info.terminated && !info.truncated, "{info:?}");
+    assert!(info.min_fall_ratio < 0.6);
+    assert!(info.time_s < 20.0);
+    // After the end, step does nothing until reset.
+    let again = env.step_into(&limp, &mut a, &mut c);
+    assert_eq!(again.time_s, info.time_s);
+    assert!(env.is_done());
+
+    // A short timeout from the start of the clip (both feet down) truncates exactly.
+    let ec = EnvConfig {
+        timeout_s: 0.4,
+        rsi: false,
+        ..EnvConfig::default()
+    };
+    let mut env = KickEnv::new(cfg.clone(), reference.clone(), ec).unwrap();
+    env.reset_into(Some(1), &mut a, &mut c);
+    let map = ActionMap::new(&cfg);
+    let mut hold = [0f32; ACTION_SIZE];
+    map.to_action(&reference.sample(0.0).q.map(|v| v as f32), &mut hold);
+    let mut n = 0;
+    let last = loop {
+        let i = env.step_into(&hold, &mut a, &mut c);
+        n += 1;
+        if i.terminated || i.truncated {
+            break i;
+        }
+    };
+    assert!(last.truncated && !last.terminated, "{last:?}");
+    assert_eq!(n, 10, "0.4 s at 40 ms");
+}
+
+fn rollout(env: &mut KickEnv, seed: u64, steps: usize) -> Vec<(Vec<f32>, f64, bool)> {
+    let (mut a, mut c) = ([0f32; OBS_SIZE], [0f32; CRITIC_SIZE]);
+    env.reset_into(Some(seed), &mut a, &mut c);
+    let mut out = Vec::new();
+    for k in 0..steps {
+        let act: [f32; ACTION_SIZE] = std::array::from_fn(|j| ((k * 7 + j * 3) % 11) as f32 / 11.0 - 0.5);
+        let i = env.step_into(&act, &mut a, &mut c);
+        let mut o = a.to_vec();
+        o.extend_from_slice(&c);
+        out.push((o, i.reward, i.terminated || i.truncated));
+        if i.terminated || i.truncated {
+            env.reset_into(None, &mut a, &mut c);
+        }
+    }
+    out
+}
+
+#[test]
+fn seeded_episodes_repeat_and_the_vector_matches_single_envs() {
+    let (cfg, reference) = setup();
+    let mut env = KickEnv::new(cfg.clone(), reference.clone(), EnvConfig::default()).unwrap();
+    let a = rollout(&mut env, 11, 60);
+    let b = rollout(&mut env, 11, 60);
+    assert_eq!(a, b, "same seed, same episode");
+    let c = rollout(&mut env, 12, 60);
+    assert_ne!(a, c);
+
+    let n = 3;
+    let mut venv = VecKickEnv::new(cfg.clone(), reference.clone(), EnvConfig::default(), n, 2).unwrap();
+    let mut buf = marta_sim::env::VecBuffers::new(n);
+    venv.reset(Some(20), &mut buf);
+    let mut singles: Vec<KickEnv> = (0..n)
+        .map(|_| KickEnv::new(cfg.clone(), reference.clone(), EnvConfig::default()).unwrap())
+        .collect();
+    let mut obs = vec![([0f32; OBS_SIZE], [0f32; CRITIC_SIZE]); n];
+    for (i, (e, (a, c))) in singles.iter_mut().zip(obs.iter_mut()).enumerate() {
+        e.reset_into(Some(20 + i as u64), a, c);
+        assert_eq!(&buf.actor[i * OBS_SIZE..(i + 1) * OBS_SIZE], &a[..]);
+    }
+    let mut ends = 0;
+    for k in 0..80 {
+        let acts: Vec<f32> = (0..n * ACTION_SIZE)
+            .map(|x| (((k * 5 + x) % 13) as f32 / 13.0 - 0.5) * 1.5)
+            .collect();
+        venv.step(&acts, &mut buf).unwrap();
+        for i in 0..n {
+            let act: &[f32; ACTION_SIZE] = acts[i * ACTION_SIZE..(i + 1) * ACTION_SIZE].try_into().unwrap();
+            let (a, c) = &mut obs[i];
+            let info = singles[i].step_into(act, a, c);
+            assert_eq!(buf.info[i], info, "env {i} step {k}");
+            if info.terminated || info.truncated {
+                ends += 1;
+                assert_eq!(&buf.final_actor[i * OBS_SIZE..(i + 1) * OBS_SIZE], &a[..]);
+                assert_eq!(&buf.final_critic[i * CRITIC_SIZE..(i + 1) * CRITIC_SIZE], &c[..]);
+                singles[i].reset_into(None, a, c);
+            }
+            assert_eq!(&buf.actor[i * OBS_SIZE..(i + 1) * OBS_SIZE], &a[..], "env {i} step {k}");
+            assert_eq!(&buf.critic[i * CRITIC_SIZE..(i + 1) * CRITIC_SIZE], &c[..]);
+        }
+    }
+    assert!(ends > 0, "the comparison covered auto-resets");
+}
+
+#[test]
+fn presets_parse_and_bad_settings_are_refused() {
+    assert_eq!(Preset::parse("EXP-01"), Some(Preset::Exp01));
+    assert_eq!(Preset::parse("exp04"), Some(Preset::Exp04));
+    assert_eq!(Preset::parse("EXP-05"), None);
+    assert_eq!(Preset::parse("foo1"), None);
+    let (cfg, reference) = setup();
+    let bad = EnvConfig {
+        control_period_s: Some(0.0125),
+        sim: marta_sim::SimConfig {
+            physics_dt_s: 0.002,
+            ..marta_sim::SimConfig::default()
+        },
+        ..EnvConfig::default()
+    };
+    let e = KickEnv::new(cfg, reference, bad).unwrap_err().to_string();
+    assert!(e.contains("0.0125"), "{e}");
+}
