@@ -6,6 +6,7 @@
 //! marta bench bus  [--config marta.toml] [--json]                 bus wire-time bound vs achieved cycle
 //! marta sim serve  [--json] [--protocol2 BUS] [--wire-time]       virtual servo buses, UM7, feet on ptys
 //! marta servo scan|provision|verify                               Dynamixel scan and provisioning
+//! marta eval --policy P [--episodes N] [--plots DIR] [--json]     evaluate a kick policy (Table 4)
 //! ```
 //! A bad configuration prints every problem it has and exits with status 2.
 
@@ -18,6 +19,8 @@ use clap::{Parser, Subcommand};
 mod bench_bus;
 #[cfg(feature = "sim")]
 mod bench_loop;
+#[cfg(feature = "sim")]
+mod eval_cmd;
 mod log_cmd;
 #[cfg(feature = "sim")]
 mod log_plot;
@@ -62,6 +65,10 @@ enum Command {
     },
     /// Run a policy through the control loop (the simulator is the default robot).
     Run(run_cmd::RunArgs),
+    /// Evaluate a kick policy over seeded simulated episodes (thesis Table 4): upright,
+    /// ball travel, foot-ball distance, pose and ankle tracking; plots.
+    #[cfg(feature = "sim")]
+    Eval(eval_cmd::EvalArgs),
     /// Flight logs: export (MCAP, CSV), plot, info.
     Log {
         #[command(subcommand)]
@@ -136,6 +143,8 @@ fn main() -> ExitCode {
         Command::Policy { command } => policy_cmd::run(command),
         Command::Servo { command } => servo_cmd::run(command),
         Command::Run(args) => run_cmd::run(args),
+        #[cfg(feature = "sim")]
+        Command::Eval(args) => eval_cmd::run(args),
         Command::Log { command } => log_cmd::run(command),
         Command::Config { config } => load_config(&config).map(|cfg| {
             println!(

@@ -1,0 +1,792 @@
+//! `marta eval`: a kick policy evaluated as in thesis Table 4, through the runtime's own
+//! control loop (ramp, policy, hold) on the simulated robot, over many seeded episodes.
+//!
+//! Each episode is a fresh [`SimRobot`] (default settings, noise on, seed `seed + i`,
+//! the ball where the reference motion has it, as in training) standing at the neutral
+//! pose. A [`Recording`] wrapper around it implements the [`Robot`] boundary and keeps a
+//! [`Snapshot`] of the true state at every `read`, i.e. once per control cycle. The
+//! metrics use the training environment's definitions ([`marta_sim::eval_support`]).
+//!
+//! Episodes run on `--threads` threads, one policy per thread; results are in episode
+//! order and the same seed gives the same per-episode metrics bit for bit.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context};
+use clap::Args;
+use marta_config::RobotConfig;
+use marta_runtime::boundary::{JointTargets, Robot, SensorFrame};
+use marta_runtime::contract::{Contract, ObservationBuilder, TASK_BALL_OFFSET_M};
+use marta_runtime::control::{ControlLoop, LoopConfig};
+use marta_runtime::policy::Policy;
+use marta_runtime::safety::{Guard, SafetyConfig};
+use marta_sim::env::HIT_DISPLACEMENT_M;
+use marta_sim::eval_support::{EvalProbe, Snapshot, FALL_FRACTION};
+use marta_sim::model::RobotModel;
+use marta_sim::motion::keypoints::Keypoint;
+use marta_sim::motion::reference::ReferenceMotion;
+use marta_sim::{SimConfig, SimError, SimRobot};
+use plotters::prelude::*;
+use serde::Serialize;
+
+use crate::load_config;
+use crate::policy_cmd::expected_contract;
+
+/// Torso tilt beyond which an episode does not count as upright, deg.
+const MAX_TILT_DEG: f64 = 45.0;
+/// Runs drawn in the top-view trajectory plots.
+const PLOTTED_RUNS: usize = 20;
+
+/// `marta eval`
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// The ONNX policy.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// The robot configuration.
+    #[arg(long, default_value_os_t = marta_config::default_config_path())]
+    pub config: PathBuf,
+    /// The reference motion the policy imitates (ball position, pose and ankle errors).
+    #[arg(long, default_value_os_t = default_reference_path())]
+    pub reference: PathBuf,
+    /// Episodes.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Seconds of policy per episode (after the ramp; default: the policy's clip
+    /// duration, one kick, or 2 s for a policy without a clip).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Min-jerk ramp to the policy's start pose, s.
+    #[arg(long, default_value_t = 1.0)]
+    pub ramp: f64,
+    /// Hold of the last targets after the policy, s.
+    #[arg(long, default_value_t = 1.0)]
+    pub hold: f64,
+    /// Seed of episode 0 (episode i uses seed + i).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Threads the episodes run on.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Multiplies every servo's stall torque.
+    #[arg(long, default_value_t = 1.0)]
+    pub torque_scale: f64,
+    /// Write the plots (ankles_top.png, pelvis_top.png, chest_height.png,
+    /// min_foot_ball.png, ball_travel.png) into this folder.
+    #[arg(long)]
+    pub plots: Option<PathBuf>,
+    /// Print only the JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The shipped reference motion (the DeepMimic kick retargeted to Marta).
+pub fn default_reference_path() -> PathBuf {
+    // runtime/cli -> the workspace root.
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../sim/data/motion/kick_ref.json")
+}
+
+/// One episode's metrics.
+#[derive(Debug, Clone, Serialize)]
+struct EpisodeMetrics {
+    episode: usize,
+    seed: u64,
+    /// At the end every fall link above 0.6 x its standing height and the torso tilted < 45 deg.
+    upright: bool,
+    /// Ball xy displacement from its start, at the end, m.
+    ball_travel_m: f64,
+    /// Minimum right foot to ball distance over the episode, m.
+    min_foot_ball_m: f64,
+    /// The ball moved more than 1 cm at some point.
+    hit: bool,
+    /// Torso link height at the end, m.
+    chest_height_m: f64,
+    /// Torso tilt at the end, deg.
+    tilt_deg: f64,
+    /// Lowest fall link height over its standing height, at the end.
+    min_fall_ratio: f64,
+    /// RMS joint-angle error to the reference over the policy phase, deg.
+    pose_rmse_deg: Option<f64>,
+    /// Mean of the right and left ankle errors, m.
+    ankle_error_m: Option<f64>,
+    /// Mean right ankle position error to the (aligned) reference, m.
+    right_ankle_error_m: Option<f64>,
+    /// Mean left ankle position error, m.
+    left_ankle_error_m: Option<f64>,
+    ramp_cycles: u64,
+    policy_cycles: u64,
+    hold_cycles: u64,
+    /// The loop's end reason (`duration`, `fault`, `error`).
+    ended_by: String,
+    faults: Vec<String>,
+}
+
+/// The summary `marta eval --json` prints.
+#[derive(Debug, Serialize)]
+struct EvalSummary {
+    policy: String,
+    reference: String,
+    episodes: usize,
+    upright_pct: f64,
+    ball_travel_m: f64,
+    ball_travel_std_m: f64,
+    min_foot_ball_m: f64,
+    hit_pct: f64,
+    pose_rmse_deg: Option<f64>,
+    ankle_error_m: Option<f64>,
+    chest_height_m: f64,
+    /// Episodes that ended by a fault or an error.
+    faulted: usize,
+    rate_hz: f64,
+    seconds: f64,
+    ramp_s: f64,
+    hold_s: f64,
+    seed: u64,
+    threads: usize,
+    torque_scale: f64,
+    wall_s: f64,
+    per_episode: Vec<EpisodeMetrics>,
+}
+
+/// The policy-phase trajectories of one episode kept for the plots: `(pelvis, left
+/// ankle, right ankle)` xy per cycle.
+type Track = Vec<[[f64; 2]; 3]>;
+
+/// What an episode returns: its metrics, and its track when it is one of the plotted runs.
+type EpisodeResult = anyhow::Result<(EpisodeMetrics, Option<Track>)>;
+
+/// A per-episode value of the table (`None`: not measured).
+type Column<'a> = &'a dyn Fn(&EpisodeMetrics) -> Option<f64>;
+
+/// Everything an episode needs, shared by the threads.
+struct Setup<'a> {
+    cfg: &'a Arc<RobotConfig>,
+    model: &'a Arc<RobotModel>,
+    probe: &'a EvalProbe,
+    reference: &'a ReferenceMotion,
+    lc: LoopConfig,
+    period_s: f64,
+    seed: u64,
+    torque_scale: f64,
+}
+
+/// A [`SimRobot`] that records a [`Snapshot`] at every `read`.
+struct Recording<'r> {
+    robot: SimRobot,
+    probe: &'r EvalProbe,
+    samples: Vec<Snapshot>,
+}
+
+impl Robot for Recording<'_> {
+    type Error = SimError;
+
+    fn read(&mut self, frame: &mut SensorFrame) -> Result<(), SimError> {
+        self.robot.read(frame)?;
+        self.samples.push(self.probe.snapshot(&self.robot));
+        Ok(())
+    }
+
+    fn write(&mut self, targets: &JointTargets) -> Result<(), SimError> {
+        self.robot.write(targets)
+    }
+
+    fn enable(&mut self, on: bool) -> Result<(), SimError> {
+        self.robot.enable(on)
+    }
+
+    fn now_ns(&self) -> u64 {
+        self.robot.now_ns()
+    }
+
+    fn sleep_until_ns(&mut self, deadline_ns: u64) -> Result<(), SimError> {
+        self.robot.sleep_until_ns(deadline_ns)
+    }
+}
+
+/// Run `marta eval`.
+pub fn run(a: EvalArgs) -> anyhow::Result<()> {
+    let wall = Instant::now();
+    ensure!(a.episodes > 0, "--episodes must be at least 1");
+    ensure!(a.threads > 0, "--threads must be at least 1");
+    ensure!(a.ramp >= 0.0 && a.ramp.is_finite(), "--ramp must be >= 0");
+    ensure!(a.hold >= 0.0 && a.hold.is_finite(), "--hold must be >= 0");
+    ensure!(
+        a.torque_scale > 0.0 && a.torque_scale.is_finite(),
+        "--torque-scale must be positive"
+    );
+    let cfg = Arc::new(load_config(&a.config)?);
+    let bytes = std::fs::read(&a.policy).with_context(|| format!("cannot read policy {}", a.policy.display()))?;
+    let reference = ReferenceMotion::load(&a.reference)
+        .with_context(|| format!("cannot load reference motion {}", a.reference.display()))?;
+    reference
+        .check_robot(&cfg)
+        .with_context(|| format!("reference motion {}", a.reference.display()))?;
+
+    // The contract, checked as `marta run` does, before any episode.
+    let rate = crate::policy_cmd::peek_rate(&a.policy, &bytes, &cfg)?;
+    if !(rate > 0.0 && rate <= 1000.0) {
+        bail!("{}: rate {rate} Hz is outside (0, 1000]", a.policy.display());
+    }
+    let file_contract = marta_runtime::policy::read_contract(&a.policy, &bytes)?;
+    let mut expected = expected_contract(&cfg, rate, &file_contract.reference_clip, file_contract.clip_duration_s);
+    expected.start_pose_rad = file_contract.start_pose_rad.clone();
+    let policy = Policy::from_bytes(&a.policy, &bytes, &expected)?;
+    let contract = policy.contract().clone();
+    drop(policy);
+    check_clip(&contract, &reference, &a.reference, a.json)?;
+
+    let seconds = a.seconds.unwrap_or(if contract.clip_duration_s > 0.0 {
+        contract.clip_duration_s
+    } else {
+        2.0
+    });
+    ensure!(
+        seconds > 0.0 && seconds.is_finite(),
+        "--seconds must be positive (an evaluation has an end)"
+    );
+    let period_s = 1.0 / rate;
+    let lc = LoopConfig {
+        period_ns: (period_s * 1e9).round() as u64,
+        duration_ns: (seconds * 1e9).round() as u64,
+        ramp_s: a.ramp,
+        hold_s: a.hold,
+        dry_run: false,
+        clip_duration_s: contract.clip_duration_s,
+        wall_clock: false,
+    };
+    let model = Arc::new(RobotModel::new(&cfg)?);
+    let probe = EvalProbe::new(&cfg, &model)?;
+    let setup = Setup {
+        cfg: &cfg,
+        model: &model,
+        probe: &probe,
+        reference: &reference,
+        lc,
+        period_s,
+        seed: a.seed,
+        torque_scale: a.torque_scale,
+    };
+
+    // Episodes on threads, one policy each, results in episode order.
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<EpisodeResult>>> = Mutex::new((0..a.episodes).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..a.threads.min(a.episodes) {
+            s.spawn(|| {
+                let mut policy = match Policy::from_bytes(&a.policy, &bytes, &expected) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        if i < a.episodes {
+                            results.lock().unwrap()[i] = Some(Err(e.into()));
+                        }
+                        return;
+                    }
+                };
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= a.episodes {
+                        return;
+                    }
+                    let r = episode(&setup, &mut policy, i);
+                    results.lock().unwrap()[i] = Some(r);
+                }
+            });
+        }
+    });
+    let mut per_episode = Vec::with_capacity(a.episodes);
+    let mut tracks = Vec::new();
+    for (i, r) in results.into_inner().unwrap().into_iter().enumerate() {
+        let (m, track) = r.with_context(|| format!("episode {i} was not run"))??;
+        per_episode.push(m);
+        tracks.extend(track);
+    }
+
+    let summary = summarise(&a, rate, seconds, per_episode, wall.elapsed().as_secs_f64());
+    if let Some(dir) = &a.plots {
+        let ref_track = reference_track(&reference, tracks.first(), period_s, seconds);
+        plots(dir, &summary, &tracks, &ref_track, &reference, &probe)?;
+        if !a.json {
+            println!("plots in {}", dir.display());
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print_table(&summary);
+    }
+    Ok(())
+}
+
+/// A policy made for another clip is refused; a different clip duration is a warning.
+fn check_clip(contract: &Contract, reference: &ReferenceMotion, path: &Path, quiet: bool) -> anyhow::Result<()> {
+    let clip = &contract.reference_clip;
+    if !clip.is_empty() && *clip != reference.meta.clip_id {
+        bail!(
+            "the policy imitates clip \"{clip}\", the reference motion {} is \"{}\" (pass --reference)",
+            path.display(),
+            reference.meta.clip_id
+        );
+    }
+    let d = contract.clip_duration_s;
+    if d > 0.0 && (d - reference.duration_s()).abs() > 1e-3 && !quiet {
+        eprintln!(
+            "warning: the policy's clip lasts {d:.3} s, the reference motion {:.3} s",
+            reference.duration_s()
+        );
+    }
+    Ok(())
+}
+
+/// Run episode `i`.
+fn episode(s: &Setup, policy: &mut Policy, i: usize) -> EpisodeResult {
+    let seed = s.seed.wrapping_add(i as u64);
+    let [bx, by, _] = s.reference.meta.retarget.ball_m;
+    let sim = SimConfig {
+        seed,
+        ball_at_m: Some([bx, by]),
+        torque_scale: s.torque_scale,
+        ..SimConfig::default()
+    };
+    let robot = SimRobot::with_model(s.cfg.clone(), s.model.clone(), sim)?;
+    let start = s.probe.snapshot(&robot);
+    let cycles = (s.lc.ramp_s + s.lc.hold_s) / s.period_s + s.lc.duration_ns as f64 * 1e-9 / s.period_s;
+    let mut rec = Recording {
+        robot,
+        probe: s.probe,
+        samples: Vec::with_capacity(cycles as usize + 4),
+    };
+    let neutral: [f32; marta_config::JOINT_COUNT] = std::array::from_fn(|j| s.cfg.neutral_pose()[j] as f32);
+    let guard = Guard::new(s.cfg, SafetyConfig::new(s.cfg, s.period_s), &neutral);
+    let builder = ObservationBuilder::new(s.cfg, TASK_BALL_OFFSET_M);
+    let stop = AtomicBool::new(false);
+    let result = ControlLoop::new(s.cfg, policy, builder, guard, None, s.lc.clone()).run(&mut rec, &stop);
+    let samples = rec.samples;
+    let end = samples.last().copied().unwrap_or(start);
+
+    let (ramp_cycles, policy_cycles, hold_cycles, ended_by, faults) = match &result {
+        Ok(r) => (
+            r.ramp_cycles,
+            r.cycles,
+            r.hold_cycles,
+            r.ended_by.to_string(),
+            r.faults.clone(),
+        ),
+        Err(e) => (0, 0, 0, "error".to_string(), vec![e.to_string()]),
+    };
+
+    let ball0 = start.ball.unwrap_or_default();
+    let ball_disp = |s: &Snapshot| {
+        let b = s.ball.unwrap_or(ball0);
+        [b[0] - ball0[0], b[1] - ball0[1], b[2] - ball0[2]]
+    };
+    let d_end = ball_disp(&end);
+    let ball_travel_m = d_end[0].hypot(d_end[1]);
+    let hit = samples
+        .iter()
+        .any(|s| ball_disp(s).iter().map(|v| v * v).sum::<f64>().sqrt() > HIT_DISPLACEMENT_M);
+    let min_foot_ball_m = samples.iter().map(|s| s.foot_ball_m).fold(start.foot_ball_m, f64::min);
+    let tilt_deg = end.tilt_rad.to_degrees();
+    let upright = end.min_fall_ratio > FALL_FRACTION && tilt_deg < MAX_TILT_DEG;
+
+    // Tracking over the policy phase: reads 1..=ramp are the ramp's (read 0 is the
+    // loop's first), the next `policy_cycles` the policy's; the policy's phase 0 is
+    // the last ramp read's time.
+    let ramp = ramp_cycles as usize;
+    let policy_samples = samples
+        .get(ramp + 1..(ramp + 1 + policy_cycles as usize).min(samples.len()))
+        .unwrap_or(&[]);
+    let mut tracking = None;
+    let mut track = None;
+    if let (Some(t0), false) = (samples.get(ramp), policy_samples.is_empty()) {
+        let shift = ref_shift(s.reference, t0);
+        let (mut sq, mut err) = (0.0, [0.0f64; 2]);
+        for p in policy_samples {
+            let r = s.reference.sample(p.t_s - t0.t_s);
+            sq += p.q.iter().zip(&r.q).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+            for (side, k) in [Keypoint::LeftAnkle, Keypoint::RightAnkle].into_iter().enumerate() {
+                let rp = r.robot_points[k.index()];
+                let rp = [rp.x + shift[0], rp.y + shift[1], rp.z + shift[2]];
+                err[side] += dist(&p.ankles[side], &rp);
+            }
+        }
+        let n = policy_samples.len() as f64;
+        let rmse = (sq / (n * marta_config::JOINT_COUNT as f64)).sqrt().to_degrees();
+        tracking = Some((rmse, err[1] / n, err[0] / n));
+        if i < PLOTTED_RUNS {
+            track = Some(
+                std::iter::once(t0)
+                    .chain(policy_samples)
+                    .map(|p| {
+                        [
+                            [p.pelvis[0], p.pelvis[1]],
+                            [p.ankles[0][0], p.ankles[0][1]],
+                            [p.ankles[1][0], p.ankles[1][1]],
+                        ]
+                    })
+                    .collect(),
+            );
+        }
+    }
+    let m = EpisodeMetrics {
+        episode: i,
+        seed,
+        upright,
+        ball_travel_m,
+        min_foot_ball_m,
+        hit,
+        chest_height_m: end.torso_z_m,
+        tilt_deg,
+        min_fall_ratio: end.min_fall_ratio,
+        pose_rmse_deg: tracking.map(|t| t.0),
+        ankle_error_m: tracking.map(|t| 0.5 * (t.1 + t.2)),
+        right_ankle_error_m: tracking.map(|t| t.1),
+        left_ankle_error_m: tracking.map(|t| t.2),
+        ramp_cycles,
+        policy_cycles,
+        hold_cycles,
+        ended_by,
+        faults,
+    };
+    Ok((m, track))
+}
+
+/// Translation that puts the reference's pelvis at t = 0 on the robot's pelvis at `t0`.
+fn ref_shift(reference: &ReferenceMotion, t0: &Snapshot) -> [f64; 3] {
+    let r0 = reference.sample(0.0).root.translation;
+    [t0.pelvis[0] - r0.x, t0.pelvis[1] - r0.y, t0.pelvis[2] - r0.z]
+}
+
+fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt()
+}
+
+/// Finite values' mean and population standard deviation (NaN when there are none).
+fn mean_std(v: impl Iterator<Item = f64>) -> (f64, f64) {
+    let v: Vec<f64> = v.filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
+    (m, var.sqrt())
+}
+
+fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
+}
+
+fn summarise(a: &EvalArgs, rate: f64, seconds: f64, per_episode: Vec<EpisodeMetrics>, wall_s: f64) -> EvalSummary {
+    let n = per_episode.len() as f64;
+    let pct = |f: fn(&EpisodeMetrics) -> bool| 100.0 * per_episode.iter().filter(|m| f(m)).count() as f64 / n;
+    let (ball_travel_m, ball_travel_std_m) = mean_std(per_episode.iter().map(|m| m.ball_travel_m));
+    EvalSummary {
+        policy: a.policy.display().to_string(),
+        reference: a.reference.display().to_string(),
+        episodes: per_episode.len(),
+        upright_pct: pct(|m| m.upright),
+        ball_travel_m,
+        ball_travel_std_m,
+        min_foot_ball_m: mean_std(per_episode.iter().map(|m| m.min_foot_ball_m)).0,
+        hit_pct: pct(|m| m.hit),
+        pose_rmse_deg: finite(mean_std(per_episode.iter().filter_map(|m| m.pose_rmse_deg)).0),
+        ankle_error_m: finite(mean_std(per_episode.iter().filter_map(|m| m.ankle_error_m)).0),
+        chest_height_m: mean_std(per_episode.iter().map(|m| m.chest_height_m)).0,
+        faulted: per_episode.iter().filter(|m| m.ended_by != "duration").count(),
+        rate_hz: rate,
+        seconds,
+        ramp_s: a.ramp,
+        hold_s: a.hold,
+        seed: a.seed,
+        threads: a.threads,
+        torque_scale: a.torque_scale,
+        wall_s,
+        per_episode,
+    }
+}
+
+fn print_table(s: &EvalSummary) {
+    println!(
+        "{}: {} episodes at {} Hz, {:.2} s of policy (ramp {} s, hold {} s), seed {}, {:.1} s wall",
+        s.policy, s.episodes, s.rate_hz, s.seconds, s.ramp_s, s.hold_s, s.seed, s.wall_s
+    );
+    let col = |f: Column| {
+        let v: Vec<f64> = s.per_episode.iter().filter_map(f).filter(|x| x.is_finite()).collect();
+        let (m, sd) = mean_std(v.iter().copied());
+        let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        (m, sd, lo, hi)
+    };
+    println!(
+        "{:<22} {:>10} {:>10} {:>10} {:>10}",
+        "metric", "mean", "std", "min", "max"
+    );
+    let rows: [(&str, Column); 6] = [
+        ("ball travel [m]", &|m| Some(m.ball_travel_m)),
+        ("min foot-ball [m]", &|m| Some(m.min_foot_ball_m)),
+        ("chest height [m]", &|m| Some(m.chest_height_m)),
+        ("torso tilt [deg]", &|m| Some(m.tilt_deg)),
+        ("pose RMSE [deg]", &|m| m.pose_rmse_deg),
+        ("ankle error [m]", &|m| m.ankle_error_m),
+    ];
+    for (name, f) in rows {
+        let (m, sd, lo, hi) = col(f);
+        println!("{name:<22} {m:>10.4} {sd:>10.4} {lo:>10.4} {hi:>10.4}");
+    }
+    println!(
+        "{:<22} {:>9.1}%\n{:<22} {:>9.1}%\n{:<22} {:>10}",
+        "upright", s.upright_pct, "hit", s.hit_pct, "faulted", s.faulted
+    );
+    for m in s.per_episode.iter().filter(|m| !m.faults.is_empty()) {
+        println!("episode {} ({}): {}", m.episode, m.ended_by, m.faults.join("; "));
+    }
+}
+
+/// The reference's `(pelvis, left ankle, right ankle)` xy over the policy phase, shifted
+/// so its pelvis at t = 0 is on the first plotted run's pelvis at its policy start.
+fn reference_track(reference: &ReferenceMotion, first: Option<&Track>, period_s: f64, seconds: f64) -> Track {
+    let r0 = reference.sample(0.0).root.translation;
+    let shift = first
+        .and_then(|t| t.first())
+        .map_or([0.0; 2], |p| [p[0][0] - r0.x, p[0][1] - r0.y]);
+    let n = (seconds / period_s).round() as usize;
+    (0..=n)
+        .map(|k| {
+            let r = reference.sample(k as f64 * period_s);
+            let xy = |k: Keypoint| {
+                let p = r.robot_points[k.index()];
+                [p.x + shift[0], p.y + shift[1]]
+            };
+            [xy(Keypoint::Pelvis), xy(Keypoint::LeftAnkle), xy(Keypoint::RightAnkle)]
+        })
+        .collect()
+}
+
+fn plots(
+    dir: &Path,
+    s: &EvalSummary,
+    tracks: &[Track],
+    ref_track: &Track,
+    reference: &ReferenceMotion,
+    probe: &EvalProbe,
+) -> anyhow::Result<()> {
+    crate::plot::register_font()?;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let ball = reference.meta.retarget.ball_m;
+    let e = |name: &str| {
+        let p = dir.join(name);
+        move |err: Box<dyn std::error::Error>| anyhow::anyhow!("drawing {}: {err}", p.display())
+    };
+    let p = dir.join("ankles_top.png");
+    top_view(
+        &p,
+        (1400, 700),
+        &[("right ankle", 2), ("left ankle", 1)],
+        tracks,
+        ref_track,
+        ball,
+    )
+    .map_err(e("ankles_top.png"))?;
+    let p = dir.join("pelvis_top.png");
+    top_view(&p, (800, 700), &[("pelvis", 0)], tracks, ref_track, ball).map_err(e("pelvis_top.png"))?;
+
+    let per = &s.per_episode;
+    let standing = probe.torso_standing_height_m();
+    per_run(
+        &dir.join("chest_height.png"),
+        "final chest (torso) height per run",
+        "m",
+        &per.iter().map(|m| m.chest_height_m).collect::<Vec<_>>(),
+        &[
+            (standing, GREEN, "standing"),
+            (FALL_FRACTION * standing, RED, "fall line (0.6 x standing)"),
+        ],
+    )
+    .map_err(e("chest_height.png"))?;
+    per_run(
+        &dir.join("min_foot_ball.png"),
+        "minimum right foot to ball distance per run",
+        "m",
+        &per.iter().map(|m| m.min_foot_ball_m).collect::<Vec<_>>(),
+        &[],
+    )
+    .map_err(e("min_foot_ball.png"))?;
+    per_run(
+        &dir.join("ball_travel.png"),
+        "ball travel per run",
+        "m",
+        &per.iter().map(|m| m.ball_travel_m).collect::<Vec<_>>(),
+        &[(HIT_DISPLACEMENT_M, RED, "hit threshold (1 cm)")],
+    )
+    .map_err(e("ball_travel.png"))?;
+    Ok(())
+}
+
+/// Top view (x forward, y left) of one point's trajectories per panel: the runs (thin,
+/// coloured), the reference (thick, black) and the ball (circle).
+fn top_view(
+    out: &Path,
+    size: (u32, u32),
+    panels: &[(&str, usize)],
+    tracks: &[Track],
+    ref_track: &Track,
+    ball: [f64; 3],
+) -> Result<(), Box<dyn std::error::Error>> {
+    let root = BitMapBackend::new(out, size).into_drawing_area();
+    root.fill(&WHITE)?;
+    let cells = root.split_evenly((1, panels.len()));
+    let ball_r = 0.11;
+    for (cell, &(name, which)) in cells.iter().zip(panels) {
+        let pts = tracks
+            .iter()
+            .flatten()
+            .chain(ref_track)
+            .map(|p| p[which])
+            .filter(|p| p[0].is_finite() && p[1].is_finite());
+        let (mut x0, mut x1, mut y0, mut y1) = (ball[0] - ball_r, ball[0] + ball_r, ball[1] - ball_r, ball[1] + ball_r);
+        for p in pts {
+            x0 = x0.min(p[0]);
+            x1 = x1.max(p[0]);
+            y0 = y0.min(p[1]);
+            y1 = y1.max(p[1]);
+        }
+        // Equal scale on both axes (the cell's drawing area is about w x (h - caption)).
+        let (w, h) = cell.dim_in_pixel();
+        let aspect = f64::from(w.saturating_sub(60).max(1)) / f64::from(h.saturating_sub(90).max(1));
+        let pad = 0.03;
+        let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+        let mut hx = (x1 - x0) / 2.0 + pad;
+        let mut hy = (y1 - y0) / 2.0 + pad;
+        if hx / hy < aspect {
+            hx = hy * aspect;
+        } else {
+            hy = hx / aspect;
+        }
+        let mut chart = ChartBuilder::on(cell)
+            .caption(
+                format!("{name}, top view ({} runs vs reference)", tracks.len()),
+                ("sans-serif", 18),
+            )
+            .margin(10)
+            .x_label_area_size(34)
+            .y_label_area_size(50)
+            .build_cartesian_2d((cx - hx)..(cx + hx), (cy - hy)..(cy + hy))?;
+        chart
+            .configure_mesh()
+            .x_desc("x [m] (forward)")
+            .y_desc("y [m] (left)")
+            .label_style(("sans-serif", 12))
+            .draw()?;
+        chart
+            .draw_series(LineSeries::new(
+                ref_track.iter().map(|p| (p[which][0], p[which][1])),
+                BLACK.stroke_width(3),
+            ))?
+            .label("reference (x: t = 0)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(3)));
+        if let Some(p) = ref_track.first() {
+            chart.draw_series(std::iter::once(Cross::new(
+                (p[which][0], p[which][1]),
+                6,
+                BLACK.stroke_width(2),
+            )))?;
+        }
+        // The runs over the reference, each with its start marked.
+        for (i, t) in tracks.iter().enumerate() {
+            let c = Palette99::pick(i).mix(0.9);
+            let s = chart.draw_series(LineSeries::new(
+                t.iter().map(|p| (p[which][0], p[which][1])),
+                c.stroke_width(2),
+            ))?;
+            if i == 0 {
+                s.label("runs (o: policy start)")
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+            }
+            if let Some(p) = t.first() {
+                chart.draw_series(std::iter::once(Circle::new((p[which][0], p[which][1]), 4, c.filled())))?;
+            }
+        }
+        chart
+            .draw_series(LineSeries::new(
+                (0..=64).map(|k| {
+                    let a = k as f64 / 64.0 * std::f64::consts::TAU;
+                    (ball[0] + ball_r * a.cos(), ball[1] + ball_r * a.sin())
+                }),
+                RGBColor(230, 120, 0).stroke_width(2),
+            ))?
+            .label("ball")
+            .legend(|(x, y)| Circle::new((x + 8, y), 5, RGBColor(230, 120, 0).stroke_width(2)));
+        chart
+            .configure_series_labels()
+            .label_font(("sans-serif", 12))
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+/// One value per run (points joined by a line), with labelled horizontal lines.
+fn per_run(
+    out: &Path,
+    title: &str,
+    unit: &str,
+    values: &[f64],
+    lines: &[(f64, RGBColor, &str)],
+) -> Result<(), Box<dyn std::error::Error>> {
+    let root = BitMapBackend::new(out, (1000, 500)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let fin = values.iter().copied().filter(|v| v.is_finite());
+    let (mut lo, mut hi) = (0.0f64, f64::MIN);
+    for v in fin.chain(lines.iter().map(|l| l.0)) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if hi <= lo {
+        hi = lo + 1e-3;
+    }
+    let pad = (hi - lo) * 0.08;
+    let n = values.len();
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("{title} ({n} runs)"), ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.5..(n as f64 - 0.5), lo..(hi + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc("run")
+        .y_desc(unit)
+        .label_style(("sans-serif", 12))
+        .draw()?;
+    let pts: Vec<(f64, f64)> = values
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| v.is_finite())
+        .map(|(i, &v)| (i as f64, v))
+        .collect();
+    chart.draw_series(LineSeries::new(pts.iter().copied(), BLUE.mix(0.4)))?;
+    chart
+        .draw_series(pts.iter().map(|&p| Circle::new(p, 4, BLUE.filled())))?
+        .label("run")
+        .legend(|(x, y)| Circle::new((x + 8, y), 4, BLUE.filled()));
+    for &(y, c, label) in lines {
+        chart
+            .draw_series(LineSeries::new([(-0.5, y), (n as f64 - 0.5, y)], c.stroke_width(2)))?
+            .label(label)
+            .legend(move |(x, yy)| PathElement::new(vec![(x, yy), (x + 16, yy)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", 12))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}

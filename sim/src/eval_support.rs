@@ -1,0 +1,152 @@
+//! What `marta eval` measures of a [`SimRobot`] (thesis Table 4), with the same
+//! definitions as the training environment ([`crate::env`]): a fall link below
+//! [`FALL_FRACTION`] of its standing height is a fall; the foot-ball distance is over the
+//! right foot's links (the children of `RightAnkleRoll` and `RightFingersPitch`).
+
+use marta_config::config::RobotConfig;
+use marta_config::JOINT_COUNT;
+use nalgebra::{Point3, Vector3};
+
+use crate::model::RobotModel;
+use crate::motion::keypoints::{Keypoint, MartaPoints};
+use crate::{SimError, SimRobot};
+
+/// A fall link below this fraction of its standing height is a fall (as
+/// [`crate::env::EnvConfig::fall_fraction`]'s default).
+pub const FALL_FRACTION: f64 = 0.6;
+
+/// The robot's true state at one instant, as `marta eval` records it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    /// Simulated time, s.
+    pub t_s: f64,
+    /// Pelvis (link 0) origin, world, m.
+    pub pelvis: [f64; 3],
+    /// Ankle key points ([`Keypoint::LeftAnkle`], [`Keypoint::RightAnkle`]), `[left, right]`, world, m.
+    pub ankles: [[f64; 3]; 2],
+    /// Torso link origin height, m.
+    pub torso_z_m: f64,
+    /// Torso tilt from its standing orientation's vertical, rad.
+    pub tilt_rad: f64,
+    /// Lowest fall link height over its standing height.
+    pub min_fall_ratio: f64,
+    /// Right foot to ball distance, m (infinite without a ball).
+    pub foot_ball_m: f64,
+    /// Ball centre, world, m (`None` without a ball).
+    pub ball: Option<[f64; 3]>,
+    /// True joint angles, rad, joint order.
+    pub q: [f64; JOINT_COUNT],
+}
+
+/// Measures [`Snapshot`]s of a robot built from one model.
+#[derive(Debug, Clone)]
+pub struct EvalProbe {
+    torso: usize,
+    right_foot: [usize; 2],
+    ankles: [(usize, Point3<f64>); 2],
+    /// `(link, standing height)` of each fall link.
+    fall: Vec<(usize, f64)>,
+    /// The world vertical in the torso's frame when standing at the neutral pose.
+    torso_up: Vector3<f64>,
+    torso_standing_z: f64,
+}
+
+impl EvalProbe {
+    /// Find the links and the standing heights (at the neutral pose) of `model`.
+    pub fn new(cfg: &RobotConfig, model: &RobotModel) -> Result<Self, SimError> {
+        let torso = model
+            .link_index("torso")
+            .ok_or_else(|| SimError::Model("the model has no link \"torso\"".into()))?;
+        let child_of = |joint: &str| {
+            model
+                .joints
+                .iter()
+                .find(|j| j.name == joint)
+                .map(|j| j.child)
+                .ok_or_else(|| SimError::Model(format!("the model has no joint \"{joint}\"")))
+        };
+        let right_foot = [child_of("RightAnkleRoll")?, child_of("RightFingersPitch")?];
+        let points = MartaPoints::new(model).map_err(|e| SimError::Model(e.to_string()))?;
+        let ankles = [
+            points.at[Keypoint::LeftAnkle.index()],
+            points.at[Keypoint::RightAnkle.index()],
+        ];
+        let q = cfg.neutral_pose();
+        let stand = model.forward_kinematics(&model.standing_root(&q), &q);
+        let fall = model.fall_links.iter().map(|&l| (l, stand[l].translation.z)).collect();
+        let torso_up = stand[torso].rotation.inverse() * Vector3::z();
+        Ok(EvalProbe {
+            torso,
+            right_foot,
+            ankles,
+            fall,
+            torso_up,
+            torso_standing_z: stand[torso].translation.z,
+        })
+    }
+
+    /// Torso link height standing at the neutral pose, m.
+    pub fn torso_standing_height_m(&self) -> f64 {
+        self.torso_standing_z
+    }
+
+    /// Standing height of the fall links, `(link name, m)`.
+    pub fn fall_heights<'m>(&self, model: &'m RobotModel) -> Vec<(&'m str, f64)> {
+        self.fall
+            .iter()
+            .map(|&(l, h)| (model.links[l].name.as_str(), h))
+            .collect()
+    }
+
+    /// Right foot to ball distance, m (min over the foot's links; infinite without a ball).
+    pub fn foot_ball_distance(&self, robot: &SimRobot) -> f64 {
+        self.right_foot
+            .iter()
+            .filter_map(|&l| robot.ball_distance(l))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The state now.
+    pub fn snapshot(&self, robot: &SimRobot) -> Snapshot {
+        let xyz = |p: Point3<f64>| [p.x, p.y, p.z];
+        let torso = robot.link_pose(self.torso);
+        let up = torso.rotation * self.torso_up;
+        let ankle = |(l, p): (usize, Point3<f64>)| xyz(robot.link_pose(l) * p);
+        Snapshot {
+            t_s: robot.time_s(),
+            pelvis: xyz(Point3::from(robot.link_pose(0).translation.vector)),
+            ankles: [ankle(self.ankles[0]), ankle(self.ankles[1])],
+            torso_z_m: torso.translation.z,
+            tilt_rad: up.z.clamp(-1.0, 1.0).acos(),
+            min_fall_ratio: self
+                .fall
+                .iter()
+                .map(|&(l, h)| robot.link_pose(l).translation.z / h)
+                .fold(f64::INFINITY, f64::min),
+            foot_ball_m: self.foot_ball_distance(robot),
+            ball: robot.ball_pose().map(|b| xyz(Point3::from(b.translation.vector))),
+            q: std::array::from_fn(|j| robot.joint_state(j).angle),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::SimConfig;
+
+    #[test]
+    fn standing_robot_is_upright_and_clear_of_the_ball() {
+        let cfg = Arc::new(marta_config::load(marta_config::default_config_path()).unwrap());
+        let robot = SimRobot::new(cfg.clone(), SimConfig::default()).unwrap();
+        let probe = EvalProbe::new(&cfg, robot.model()).unwrap();
+        let s = probe.snapshot(&robot);
+        assert!(s.tilt_rad < 1e-6, "{}", s.tilt_rad);
+        assert!((s.min_fall_ratio - 1.0).abs() < 0.01, "{}", s.min_fall_ratio);
+        assert!(s.foot_ball_m > 0.0 && s.foot_ball_m.is_finite(), "{}", s.foot_ball_m);
+        assert!((s.torso_z_m - probe.torso_standing_height_m()).abs() < 0.002);
+        assert!(s.ankles[0][1] > s.ankles[1][1], "left ankle is at +y");
+    }
+}
