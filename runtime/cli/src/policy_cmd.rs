@@ -16,6 +16,23 @@ pub enum PolicyCommand {
     Contract(ContractArgs),
     /// Load a policy, check its contract against the robot and report how it runs.
     Check(CheckArgs),
+    /// Run a policy on observations from a JSON file (`[[103 values], ...]`) and print
+    /// its actions as JSON: the runtime's own inference, for parity checks of exporters.
+    Infer(InferArgs),
+}
+
+/// `marta policy infer`
+#[derive(Debug, Args)]
+pub struct InferArgs {
+    /// The ONNX policy.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Observations: a JSON array of arrays of the contract's observation size.
+    #[arg(long)]
+    pub obs: PathBuf,
+    /// The robot configuration.
+    #[arg(long, default_value_os_t = marta_config::default_config_path())]
+    pub config: PathBuf,
 }
 
 /// Robot and rate of a contract.
@@ -33,6 +50,11 @@ pub struct ContractArgs {
     /// Reference clip duration, s (the phase input runs over it).
     #[arg(long, default_value_t = 0.0)]
     pub clip_duration: f64,
+    /// A reference motion (`marta motion retarget` output): sets the clip id, its
+    /// duration and the start pose (the clip's first frame) instead.
+    #[cfg(feature = "sim")]
+    #[arg(long, conflicts_with_all = ["clip", "clip_duration"])]
+    pub reference: Option<PathBuf>,
 }
 
 /// `marta policy check`
@@ -60,7 +82,17 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
         PolicyCommand::Contract(a) => {
             anyhow::ensure!(a.rate > 0.0, "--rate must be positive");
             let cfg = load_config(&a.config)?;
-            let c = expected_contract(&cfg, a.rate, &a.clip, a.clip_duration);
+            #[allow(unused_mut)] // only changed with the simulator's reference loader
+            let mut c = expected_contract(&cfg, a.rate, &a.clip, a.clip_duration);
+            #[cfg(feature = "sim")]
+            if let Some(path) = &a.reference {
+                let r = marta_sim::motion::reference::ReferenceMotion::load(path)?;
+                r.check_robot(&cfg)?;
+                let q0 = r.frames()[0].q;
+                let start: [f64; marta_config::JOINT_COUNT] =
+                    std::array::from_fn(|j| q0[j].clamp(cfg.joints[j].min_rad, cfg.joints[j].max_rad));
+                c = Contract::for_robot(&cfg, 1.0 / a.rate, &r.meta.clip_id, r.duration_s(), &start);
+            }
             let metadata: serde_json::Map<String, serde_json::Value> = c
                 .to_metadata()
                 .into_iter()
@@ -105,6 +137,34 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
                 policy.backend(),
                 policy.widths().unwrap_or_default()
             );
+            Ok(())
+        }
+        PolicyCommand::Infer(a) => {
+            let cfg = load_config(&a.config)?;
+            let bytes =
+                std::fs::read(&a.policy).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", a.policy.display()))?;
+            let rate = peek_rate(&a.policy, &bytes, &cfg)?;
+            let expected = expected_contract(&cfg, rate, "", 0.0);
+            let mut policy = Policy::from_bytes(&a.policy, &bytes, &expected)?;
+            let text =
+                std::fs::read_to_string(&a.obs).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", a.obs.display()))?;
+            let rows: Vec<Vec<f32>> = serde_json::from_str(&text)
+                .map_err(|e| anyhow::anyhow!("{}: not a JSON array of observations: {e}", a.obs.display()))?;
+            let mut out = Vec::with_capacity(rows.len());
+            for (i, row) in rows.iter().enumerate() {
+                let obs: &[f32; OBS_SIZE] = row.as_slice().try_into().map_err(|_| {
+                    anyhow::anyhow!(
+                        "{}: observation {i} has {} values, the contract's has {OBS_SIZE}",
+                        a.obs.display(),
+                        row.len()
+                    )
+                })?;
+                let mut act = [0f32; ACTION_SIZE];
+                policy.infer(obs, &mut act)?;
+                out.push(act.to_vec());
+            }
+            let report = serde_json::json!({"backend": policy.backend(), "actions": out});
+            println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }
     }
