@@ -1,0 +1,254 @@
+"""``marta-export``: a trained actor to ONNX with the policy contract, and parity checks.
+
+The exported graph is the deterministic actor ``obs (batch x 103) -> action (batch x 25)``:
+``tanh`` of the Gaussian mean (and for residual policies ``clip(a_ref(phase) + scale *
+tanh(mean), -1, 1)``). The contract's action mapping (``q = centre + half_range * a``)
+is applied by the runtime, never in the graph (DESIGN section 5).
+
+Accepted inputs:
+
+* a Stable-Baselines3 SAC checkpoint (``.zip``) trained by ``marta-train``;
+* a plain torch actor: a pickled ``nn.Module`` mapping obs to ``a``, or an rlkit-style
+  ``TanhGaussianPolicy`` state dict (``fcs.N.weight/bias``, ``last_fc.weight/bias``),
+  given with ``--torch-actor``.
+
+Parity: torch, onnxruntime and the Rust runtime (``marta policy infer``) on the same
+observations (rollouts of the simulator plus random ones); the maximum absolute
+difference must be <= ``--tol`` (1e-5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch as th
+from torch import nn
+
+from .contract import DEFAULT_CONFIG, DEFAULT_REFERENCE, Contract, run_marta
+from .reference import ReferencePrior, fourier_features
+
+OPSET = 17
+# IR 8 came with opset 17; newer onnx writes IR versions onnxruntime 1.31 and tract refuse.
+IR_VERSION = 8
+
+
+class PriorModule(nn.Module):
+    """``a_ref(phase)`` of :class:`ReferencePrior` in torch (exportable ops only)."""
+
+    def __init__(self, prior: ReferencePrior):
+        super().__init__()
+        self.register_buffer("coef", th.tensor(prior.coef, dtype=th.float32))
+        self.harmonics = prior.harmonics
+        self.offset = prior.phase_offset
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        s = obs[:, self.offset]
+        c = obs[:, self.offset + 1]
+        return fourier_features(s, c, self.harmonics, xp=th) @ self.coef
+
+
+class DeterministicActor(nn.Module):
+    """``obs -> tanh(mean(obs))`` (optionally as a residual on the reference prior)."""
+
+    def __init__(self, body: nn.Module, prior: ReferencePrior | None = None, residual_scale: float = 0.0):
+        super().__init__()
+        self.body = body
+        self.prior = PriorModule(prior) if prior is not None else None
+        self.residual_scale = float(residual_scale)
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        a = th.tanh(self.body(obs))
+        if self.prior is not None:
+            a = th.clamp(self.prior(obs) + self.residual_scale * a, -1.0, 1.0)
+        return a
+
+
+def sb3_body(actor) -> nn.Module:
+    """The mean path of an SB3 SAC actor (features are the first 103 values already)."""
+    return nn.Sequential(actor.latent_pi, actor.mu)
+
+
+def rlkit_body(state: dict[str, th.Tensor]) -> nn.Module:
+    """An rlkit ``TanhGaussianPolicy`` mean path from its state dict (ReLU hidden layers)."""
+    layers: list[nn.Module] = []
+    k = 0
+    while f"fcs.{k}.weight" in state:
+        w, b = state[f"fcs.{k}.weight"], state[f"fcs.{k}.bias"]
+        lin = nn.Linear(w.shape[1], w.shape[0])
+        lin.weight.data.copy_(w)
+        lin.bias.data.copy_(b)
+        layers += [lin, nn.ReLU()]
+        k += 1
+    if "last_fc.weight" not in state:
+        raise ValueError(f"not an rlkit TanhGaussianPolicy state dict: keys {sorted(state)[:6]}...")
+    w, b = state["last_fc.weight"], state["last_fc.bias"]
+    last = nn.Linear(w.shape[1], w.shape[0])
+    last.weight.data.copy_(w)
+    last.bias.data.copy_(b)
+    layers.append(last)
+    return nn.Sequential(*layers)
+
+
+def load_actor(args) -> tuple[DeterministicActor, dict]:
+    """The deterministic actor and what is known of its training."""
+    if args.model:
+        from stable_baselines3 import SAC
+
+        from .sac import AsymmetricSACPolicy  # noqa: F401  (unpickling needs the class)
+
+        model = SAC.load(args.model, device="cpu")
+        meta_path = Path(args.model).with_name("train.json")
+        train = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+        prior = ReferencePrior.from_dict(train["prior"]) if train.get("prior") else None
+        scale = float(train.get("residual_scale", 0.0))
+        return DeterministicActor(sb3_body(model.policy.actor), prior, scale).eval(), train
+    obj = th.load(args.torch_actor, map_location="cpu", weights_only=False)
+    if isinstance(obj, nn.Module):
+        return DeterministicActor(_PlainModule(obj)).eval(), {"source": "torch module"}
+    if isinstance(obj, dict):
+        state = obj.get("state_dict", obj)
+        return DeterministicActor(rlkit_body(state)).eval(), {"source": "rlkit TanhGaussianPolicy state dict"}
+    raise ValueError(f"{args.torch_actor}: neither an nn.Module nor a state dict ({type(obj).__name__})")
+
+
+class _PlainModule(nn.Module):
+    """A user's module that already outputs ``a`` in [-1, 1]: undo the export's tanh."""
+
+    def __init__(self, m: nn.Module):
+        super().__init__()
+        self.m = m
+
+    def forward(self, obs):
+        return th.atanh(th.clamp(self.m(obs), -1 + 1e-7, 1 - 1e-7))
+
+
+def export_onnx(actor: DeterministicActor, contract: Contract, out: Path, extra: dict[str, str]) -> None:
+    """Write ``out`` with the contract metadata."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dummy = th.zeros(1, contract.obs_size)
+    with tempfile.TemporaryDirectory() as tmp:
+        raw = Path(tmp) / "raw.onnx"
+        th.onnx.export(
+            actor,
+            (dummy,),
+            str(raw),
+            input_names=["obs"],
+            output_names=["action"],
+            dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}},
+            opset_version=OPSET,
+            dynamo=False,
+        )
+        model = onnx.load(str(raw))
+    model.ir_version = IR_VERSION
+    del model.metadata_props[:]
+    for k, v in {**contract.metadata, **extra}.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=str(v)))
+    onnx.checker.check_model(model)
+    onnx.save(model, str(out))
+
+
+def parity_observations(contract: Contract, n_rollout: int, n_random: int, seed: int) -> np.ndarray:
+    """Observations from simulator rollouts (random actions) plus random normal ones."""
+    from marta_sim import _native
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    env = _native.KickEnv(control_period_s=1.0 / contract.rate_hz)
+    actor, _, _ = env.reset(seed)
+    for _ in range(n_rollout):
+        rows.append(np.asarray(actor, np.float32))
+        actor, _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, contract.action_size).astype(np.float32))
+        if term or trunc:
+            actor, _, _ = env.reset(None)
+    rows += list(rng.normal(0, 1, (n_random, contract.obs_size)).astype(np.float32))
+    return np.stack(rows).astype(np.float32)
+
+
+def parity(actor: DeterministicActor, path: Path, obs: np.ndarray, config: Path) -> dict:
+    """Max |difference| between torch, onnxruntime and the Rust runtime."""
+    import onnxruntime as ort
+
+    with th.no_grad():
+        a_torch = actor(th.from_numpy(obs)).numpy()
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    a_ort = sess.run(["action"], {"obs": obs})[0]
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump(obs.tolist(), f)
+        obs_file = f.name
+    rust = json.loads(run_marta("policy", "infer", "--policy", str(path), "--obs", obs_file, "--config", str(config)))
+    Path(obs_file).unlink()
+    a_rust = np.array(rust["actions"], np.float32)
+    return {
+        "observations": int(obs.shape[0]),
+        "torch_vs_onnxruntime": float(np.abs(a_torch - a_ort).max()),
+        "torch_vs_rust": float(np.abs(a_torch - a_rust).max()),
+        "onnxruntime_vs_rust": float(np.abs(a_ort - a_rust).max()),
+        "rust_backend": rust["backend"],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="marta-export", description=__doc__.split("\n\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--model", type=Path, help="SB3 SAC checkpoint (.zip) from marta-train")
+    src.add_argument("--torch-actor", type=Path, help="torch nn.Module or rlkit TanhGaussianPolicy state dict")
+    p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    p.add_argument("--rate", type=float, help="control rate, Hz (default: the training's)")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    p.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
+    p.add_argument("--tol", type=float, default=1e-5, help="parity tolerance (max abs difference)")
+    p.add_argument("--parity-rollout", type=int, default=200)
+    p.add_argument("--parity-random", type=int, default=56)
+    p.add_argument("--no-parity", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    args = p.parse_args(argv)
+
+    actor, train = load_actor(args)
+    rate = args.rate or train.get("rate_hz")
+    if not rate:
+        p.error("--rate is needed when the training's rate is not known")
+    contract = Contract.query(rate, args.reference, args.config)
+    extra = {
+        "marta.export.source": str(args.model or args.torch_actor),
+        "marta.export.trainer": train.get("trainer", train.get("source", "unknown")),
+        "marta.export.preset": str(train.get("preset", "")),
+        "marta.export.residual_scale": str(actor.residual_scale),
+    }
+    export_onnx(actor, contract, args.out, extra)
+    report = {"onnx": str(args.out), "rate_hz": rate, "residual": actor.prior is not None}
+    ok = True
+    if not args.no_parity:
+        obs = parity_observations(contract, args.parity_rollout, args.parity_random, seed=1)
+        par = parity(actor, args.out, obs, args.config)
+        report["parity"] = par
+        worst = max(par["torch_vs_onnxruntime"], par["torch_vs_rust"], par["onnxruntime_vs_rust"])
+        ok = worst <= args.tol
+        report["parity_ok"] = ok
+    check = run_marta("policy", "check", "--policy", str(args.out), "--config", str(args.config)).strip()
+    report["runtime_check"] = check
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"wrote {args.out} ({rate} Hz, residual: {report['residual']})")
+        if "parity" in report:
+            par = report["parity"]
+            print(
+                f"parity over {par['observations']} observations: torch-ort {par['torch_vs_onnxruntime']:.2e}, "
+                f"torch-rust {par['torch_vs_rust']:.2e}, ort-rust {par['onnxruntime_vs_rust']:.2e} "
+                f"(rust backend {par['rust_backend']}) -> {'ok' if ok else 'FAILED'} (tol {args.tol:g})"
+            )
+        print(check)
+    if not ok:
+        print(f"marta-export: parity above {args.tol:g}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
