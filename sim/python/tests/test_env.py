@@ -6,6 +6,7 @@ Run after ``bash scripts/setup-python.sh`` (which builds the binding into .venv)
 ``.venv/bin/python -m pytest -q sim/python/tests``.
 """
 
+import time
 import warnings
 
 import gymnasium
@@ -274,3 +275,28 @@ def test_bench_rust_reports_a_rate():
     assert env.bench_rust(20, 0) > 0
     v = marta_sim.VecKickEnv(2, threads=2)
     assert v.bench_rust(10, 0) > 0
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_gil_is_released_while_the_physics_runs(vector):
+    import threading
+
+    env = marta_sim.VecKickEnv(2, threads=2) if vector else marta_sim.KickEnv()
+    span = {}
+
+    def work():
+        span["start"] = time.perf_counter()
+        env.bench_rust(150, 0)
+        span["end"] = time.perf_counter()
+
+    ticks = []
+    t = threading.Thread(target=work)
+    t.start()
+    while t.is_alive():
+        ticks.append(time.perf_counter())
+    t.join()
+    start, end = span["start"], span["end"]
+    assert end - start > 0.2
+    # With the GIL held for the whole call this thread could not run inside it at all.
+    inside = [x for x in ticks if start + 0.05 < x < end - 0.05]
+    assert len(inside) > 1000
