@@ -19,14 +19,16 @@ if [ "$want" != "$have" ]; then
   echo "$want" > .venv/.requirements.sha256
 fi
 # The simulator's Python binding (sim/python: marta_sim, its Gymnasium environments), built
-# in release into .venv. Skipped when the Rust sources it is built from (the workspace's
-# crates but the CLI and tests) and the binding's Python files are those of the last
-# successful install (stamp .venv/.marta-sim.sha256); cargo's incremental build would
-# only take ~15 s more, but maturin repackages and reinstalls the wheel each time.
+# in release into .venv. Skipped when the sources it is built from (the manifests and
+# lock, firmware-config, runtime/src, sim, the binding's Rust and Python files; tests
+# excluded) are those of the last successful install (stamp .venv/.marta-sim.sha256):
+# cargo's incremental build is fast (~10 s after a change in sim), but even with nothing
+# to compile maturin repackages and reinstalls the wheel (~3 s a run).
 sim_stamp=$(
   { git ls-files -co --exclude-standard -- Cargo.toml Cargo.lock firmware-config runtime/src runtime/Cargo.toml sim \
       2>/dev/null || find Cargo.toml Cargo.lock firmware-config runtime/src runtime/Cargo.toml sim -type f; } \
-    | grep -v -e '/tests/' -e '__pycache__' | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -d' ' -f1
+    | grep -v -e '/tests/' -e '__pycache__' | LC_ALL=C sort \
+    | while read -r f; do if [ -f "$f" ]; then sha256sum -- "$f"; fi; done | sha256sum | cut -d' ' -f1
 )
 have_sim=$(cat .venv/.marta-sim.sha256 2>/dev/null || true)
 if [ "$sim_stamp" != "$have_sim" ] || ! .venv/bin/python -c "import marta_sim" 2>/dev/null; then
