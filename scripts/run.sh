@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# The main job. Until a trained kick policy ships (policies/kick.onnx), this runs the
-# simulated robot holding its neutral pose under servo control for 10 s and prints the
-# summary; extra arguments go to `marta sim stand`.
+# The main job: the shipped kick policy (policies/kick.onnx) on the simulated robot,
+# through the runtime's control loop (ramp to the start pose, the kick, hold, torque off),
+# over 50 seeded episodes; prints the thesis Table 4 metrics (upright %, ball travel, min
+# foot-ball distance) and the pose tracking error. Extra arguments go to `marta eval`,
+# e.g. `bash scripts/run.sh --episodes 10 --json --plots out/eval`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 1; }
 cargo build --release --locked -p marta-cli
-./target/release/marta sim stand --seconds 10 "$@"
+./target/release/marta eval --policy policies/kick.onnx --episodes 50 "$@"

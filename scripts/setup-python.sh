@@ -36,3 +36,9 @@ if [ "$sim_stamp" != "$have_sim" ] || ! .venv/bin/python -c "import marta_sim" 2
   .venv/bin/maturin develop --release --quiet --manifest-path sim/python/Cargo.toml
   echo "$sim_stamp" > .venv/.marta-sim.sha256
 fi
+# policy-export (marta_policy: marta-train, marta-export, marta-plot-training), editable, so
+# the checkout's code is what runs; its dependencies are the pinned requirements above.
+if ! .venv/bin/python -c "import marta_policy" 2>/dev/null; then
+  echo "setup-python: installing policy-export into .venv" >&2
+  .venv/bin/python -m pip install --quiet --no-deps -e policy-export
+fi

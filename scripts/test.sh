@@ -14,5 +14,6 @@ cargo test --workspace --exclude marta-sim-py --locked "$@"
 # `-p marta-cli` alone would resolve features differently and rebuild everything.
 [ -x target/debug/marta ] || cargo build -p marta-cli --locked
 bash scripts/setup-python.sh
-# The hil Python suite, and the simulator's binding and Gymnasium environments.
-.venv/bin/python -m pytest -q hil-tests/python sim/python/tests
+# The hil Python suite, the simulator's binding and Gymnasium environments, and the
+# export path for real: a tiny SAC run -> ONNX -> parity -> the runtime loads and runs it.
+.venv/bin/python -m pytest -q hil-tests/python sim/python/tests policy-export/tests

@@ -25,7 +25,8 @@ use std::time::Instant;
 use marta_config::config::{ConfigError, RobotConfig};
 use marta_runtime::contract::{ACTION_SIZE, OBS_SIZE};
 use marta_sim::env::{
-    EnvConfig, EnvError, KickEnv, Preset, StepInfo, CRITIC_LAYOUT, CRITIC_SIZE, TERM_COUNT, TERM_NAMES,
+    EnvConfig, EnvError, KickEnv, Preset, StepInfo, VecBuffers, VecKickEnv, CRITIC_LAYOUT, CRITIC_SIZE, TERM_COUNT,
+    TERM_NAMES,
 };
 use marta_sim::motion::reference::ReferenceMotion;
 use marta_sim::motion::MotionError;
@@ -395,110 +396,26 @@ impl PyKickEnv {
     }
 }
 
-/// Rows of a flat buffer as fixed-size arrays.
-fn rows<const N: usize>(v: &mut [f32]) -> impl Iterator<Item = &mut [f32; N]> {
-    v.chunks_exact_mut(N).map(|c| c.try_into().expect("exact chunk"))
-}
-
-/// The per-environment outputs of a vector step.
-struct VecOut {
-    actor: Vec<f32>,
-    critic: Vec<f32>,
-    info: Vec<StepInfo>,
-    final_actor: Vec<f32>,
-    final_critic: Vec<f32>,
-}
-
-impl VecOut {
-    fn new(n: usize) -> Self {
-        VecOut {
-            actor: vec![0.0; n * OBS_SIZE],
-            critic: vec![0.0; n * CRITIC_SIZE],
-            info: vec![StepInfo::default(); n],
-            final_actor: vec![0.0; n * OBS_SIZE],
-            final_critic: vec![0.0; n * CRITIC_SIZE],
-        }
-    }
-}
-
-/// N environments on threads: the semantics of `marta_sim::env::VecKickEnv` (contiguous
-/// chunks on scoped threads, auto-reset in the step, environment `i` seeded `s + i`),
-/// with per-environment seeds and final observations zeroed where no episode ended.
+/// The shared vector environment and its output buffers.
 struct Vector {
-    envs: Vec<KickEnv>,
+    env: VecKickEnv,
     threads: usize,
-    out: VecOut,
+    out: VecBuffers,
 }
 
 impl Vector {
-    fn chunk(&self) -> usize {
-        self.envs.len().div_ceil(self.threads)
+    fn len(&self) -> usize {
+        self.env.len()
     }
 
-    /// Reset every environment, `seeds[i]` for environment `i` (`None`: continue).
     fn reset(&mut self, seeds: &[Option<u64>]) {
-        let chunk = self.chunk();
-        let out = &mut self.out;
-        std::thread::scope(|scope| {
-            let parts = self
-                .envs
-                .chunks_mut(chunk)
-                .zip(seeds.chunks(chunk))
-                .zip(out.actor.chunks_mut(chunk * OBS_SIZE))
-                .zip(out.critic.chunks_mut(chunk * CRITIC_SIZE));
-            for (((envs, seeds), actor), critic) in parts {
-                scope.spawn(move || {
-                    for (((env, s), a), c) in envs.iter_mut().zip(seeds).zip(rows(actor)).zip(rows(critic)) {
-                        env.reset_into(*s, a, c);
-                    }
-                });
-            }
-        });
-        for (inf, env) in out.info.iter_mut().zip(&self.envs) {
-            *inf = *env.last_info();
-        }
+        self.env.reset_each(seeds, &mut self.out);
     }
 
-    /// Step every environment with its row of `actions`; reset those whose episode
-    /// ended, keeping their final observations.
     fn step(&mut self, actions: &[f32]) {
-        let chunk = self.chunk();
-        let out = &mut self.out;
-        std::thread::scope(|scope| {
-            let parts = self
-                .envs
-                .chunks_mut(chunk)
-                .zip(actions.chunks(chunk * ACTION_SIZE))
-                .zip(out.actor.chunks_mut(chunk * OBS_SIZE))
-                .zip(out.critic.chunks_mut(chunk * CRITIC_SIZE))
-                .zip(out.info.chunks_mut(chunk))
-                .zip(out.final_actor.chunks_mut(chunk * OBS_SIZE))
-                .zip(out.final_critic.chunks_mut(chunk * CRITIC_SIZE));
-            for ((((((envs, acts), actor), critic), info), fa), fc) in parts {
-                scope.spawn(move || {
-                    let it = envs
-                        .iter_mut()
-                        .zip(acts.chunks_exact(ACTION_SIZE))
-                        .zip(rows(actor))
-                        .zip(rows(critic))
-                        .zip(info.iter_mut())
-                        .zip(rows::<OBS_SIZE>(fa))
-                        .zip(rows::<CRITIC_SIZE>(fc));
-                    for ((((((env, act), a), c), inf), fa), fc) in it {
-                        let act: &[f32; ACTION_SIZE] = act.try_into().expect("exact chunk");
-                        *inf = env.step_into(act, a, c);
-                        if env.is_done() {
-                            fa.copy_from_slice(a);
-                            fc.copy_from_slice(c);
-                            env.reset_into(None, a, c);
-                        } else {
-                            fa.fill(0.0);
-                            fc.fill(0.0);
-                        }
-                    }
-                });
-            }
-        });
+        self.env
+            .step(actions, &mut self.out)
+            .expect("the action buffer is sized for the vector");
     }
 }
 
@@ -551,21 +468,16 @@ impl PyVecKickEnv {
             torque_scale,
             noise,
         )?;
-        let envs = py
-            .detach(|| {
-                let model = Arc::new(marta_sim::model::RobotModel::new(&l.cfg)?);
-                (0..num_envs)
-                    .map(|_| KickEnv::with_model(l.cfg.clone(), model.clone(), l.reference.clone(), l.ec.clone()))
-                    .collect::<Result<Vec<_>, EnvError>>()
-            })
+        let env = py
+            .detach(|| VecKickEnv::new(l.cfg.clone(), l.reference.clone(), l.ec.clone(), num_envs, threads))
             .map_err(|e| env_err(e, &l.reference_path))?;
-        let period_s = envs[0].control_period_s();
-        let preset = envs[0].spec().preset;
+        let period_s = env.envs()[0].control_period_s();
+        let preset = env.envs()[0].spec().preset;
         Ok(PyVecKickEnv {
             v: Vector {
-                envs,
+                env,
                 threads: threads.min(num_envs),
-                out: VecOut::new(num_envs),
+                out: VecBuffers::new(num_envs),
             },
             period_s,
             timeout_s,
@@ -578,7 +490,7 @@ impl PyVecKickEnv {
     /// `None`s). Returns `(actor [n, OBS_SIZE], critic [n, CRITIC_SIZE])` float32.
     #[pyo3(signature = (seed=None))]
     fn reset<'py>(&mut self, py: Python<'py>, seed: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyTuple>> {
-        let n = self.v.envs.len();
+        let n = self.v.len();
         let seeds: Vec<Option<u64>> = match seed {
             None => vec![None; n],
             Some(s) if s.is_none() => vec![None; n],
@@ -618,7 +530,7 @@ impl PyVecKickEnv {
     /// `reference_time_s`, `tilt_rad`, `min_fall_ratio`, `diverged` (the step's, before
     /// any reset).
     fn step<'py>(&mut self, py: Python<'py>, actions: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
-        let n = self.v.envs.len();
+        let n = self.v.len();
         let mut acts = vec![0.0f32; n * ACTION_SIZE];
         read_action(actions, &[n, ACTION_SIZE], &mut acts)?;
         let v = &mut self.v;
@@ -653,7 +565,7 @@ impl PyVecKickEnv {
     fn bench_rust(&mut self, py: Python<'_>, steps: u64, seed: u64) -> f64 {
         let v = &mut self.v;
         py.detach(|| {
-            let n = v.envs.len();
+            let n = v.len();
             let zero = vec![0.0f32; n * ACTION_SIZE];
             let seeds: Vec<Option<u64>> = (0..n as u64).map(|i| Some(seed.wrapping_add(i))).collect();
             let start = Instant::now();
@@ -668,7 +580,7 @@ impl PyVecKickEnv {
     /// Number of environments.
     #[getter]
     fn num_envs(&self) -> usize {
-        self.v.envs.len()
+        self.v.len()
     }
 
     /// Number of threads a step uses.
@@ -728,7 +640,7 @@ impl PyVecKickEnv {
     fn __repr__(&self) -> String {
         format!(
             "VecKickEnv(num_envs={}, threads={}, preset={:?}, control_period_s={})",
-            self.v.envs.len(),
+            self.v.len(),
             self.v.threads,
             self.preset.name(),
             self.period_s

@@ -11,7 +11,7 @@ use crate::motion::reference::ReferenceMotion;
 
 /// N independent [`KickEnv`]s. `step` steps them all, `threads` at a time (scoped
 /// threads over contiguous chunks), and resets an environment whose episode ended in
-/// the same call (its final observations are kept in `final_*`). Environment `i` of a
+/// the same call (its final observations are kept in `final_*`, zero rows elsewhere). Environment `i` of a
 /// vector seeded `s` is exactly a single environment seeded `s + i`.
 pub struct VecKickEnv {
     envs: Vec<KickEnv>,
@@ -104,24 +104,36 @@ impl VecKickEnv {
 
     /// Reset every environment; `Some(seed)` seeds environment `i` with `seed + i`.
     pub fn reset(&mut self, seed: Option<u64>, out: &mut VecBuffers) {
+        let seeds: Vec<Option<u64>> = (0..self.envs.len())
+            .map(|i| seed.map(|s| s.wrapping_add(i as u64)))
+            .collect();
+        self.reset_each(&seeds, out);
+    }
+
+    /// Reset environment `i` with `seeds[i]` (`None`: it continues its random stream).
+    pub fn reset_each(&mut self, seeds: &[Option<u64>], out: &mut VecBuffers) {
+        assert_eq!(seeds.len(), self.envs.len(), "one seed per environment");
         let chunk = self.chunk();
         std::thread::scope(|scope| {
             let parts = self
                 .envs
                 .chunks_mut(chunk)
+                .zip(seeds.chunks(chunk))
                 .zip(out.actor.chunks_mut(chunk * OBS_SIZE))
-                .zip(out.critic.chunks_mut(chunk * CRITIC_SIZE))
-                .enumerate();
-            for (c, ((envs, actor), critic)) in parts {
+                .zip(out.critic.chunks_mut(chunk * CRITIC_SIZE));
+            for (((envs, seeds), actor), critic) in parts {
                 scope.spawn(move || {
-                    for (i, ((env, a), cr)) in envs.iter_mut().zip(rows(actor)).zip(rows(critic)).enumerate() {
-                        let s = seed.map(|s| s.wrapping_add((c * chunk + i) as u64));
-                        env.reset_into(s, a, cr);
+                    for (((env, s), a), cr) in envs.iter_mut().zip(seeds).zip(rows(actor)).zip(rows(critic)) {
+                        env.reset_into(*s, a, cr);
                     }
                 });
             }
         });
-        out.info.fill(StepInfo::default());
+        for (inf, env) in out.info.iter_mut().zip(&self.envs) {
+            *inf = *env.last_info();
+        }
+        out.final_actor.fill(0.0);
+        out.final_critic.fill(0.0);
     }
 
     /// Step every environment with its row of `actions` (`n x ACTION_SIZE`).
@@ -162,6 +174,9 @@ impl VecKickEnv {
                             fa.copy_from_slice(a);
                             fc.copy_from_slice(cr);
                             env.reset_into(None, a, cr);
+                        } else {
+                            fa.fill(0.0);
+                            fc.fill(0.0);
                         }
                     }
                 });
