@@ -103,8 +103,10 @@ def load_actor(args) -> tuple[DeterministicActor, dict]:
         from .sac import AsymmetricSACPolicy  # noqa: F401  (unpickling needs the class)
 
         model = SAC.load(args.model, device="cpu")
-        meta_path = Path(args.model).with_name("train.json")
-        train = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+        # train.json sits beside model.zip, or one level up from checkpoints/.
+        here = Path(args.model).resolve().parent
+        metas = [m for m in (here / "train.json", here.parent / "train.json") if m.is_file()]
+        train = json.loads(metas[0].read_text()) if metas else {}
         prior = ReferencePrior.from_dict(train["prior"]) if train.get("prior") else None
         scale = float(train.get("residual_scale", 0.0))
         return DeterministicActor(sb3_body(model.policy.actor), prior, scale).eval(), train
