@@ -57,15 +57,7 @@ impl EvalProbe {
         let torso = model
             .link_index("torso")
             .ok_or_else(|| SimError::Model("the model has no link \"torso\"".into()))?;
-        let child_of = |joint: &str| {
-            model
-                .joints
-                .iter()
-                .find(|j| j.name == joint)
-                .map(|j| j.child)
-                .ok_or_else(|| SimError::Model(format!("the model has no joint \"{joint}\"")))
-        };
-        let right_foot = [child_of("RightAnkleRoll")?, child_of("RightFingersPitch")?];
+        let right_foot = model.right_foot_links()?;
         let points = MartaPoints::new(model).map_err(|e| SimError::Model(e.to_string()))?;
         let ankles = [
             points.at[Keypoint::LeftAnkle.index()],
@@ -73,7 +65,7 @@ impl EvalProbe {
         ];
         let q = cfg.neutral_pose();
         let stand = model.forward_kinematics(&model.standing_root(&q), &q);
-        let fall = model.fall_links.iter().map(|&l| (l, stand[l].translation.z)).collect();
+        let fall = model.fall_heights(&q);
         let torso_up = stand[torso].rotation.inverse() * Vector3::z();
         Ok(EvalProbe {
             torso,

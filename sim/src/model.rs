@@ -384,6 +384,31 @@ impl RobotModel {
         Point3::from(acc / self.mass)
     }
 
+    /// The link a joint moves, by the joint's Table-2 name.
+    pub fn joint_child(&self, joint: &str) -> Result<usize, SimError> {
+        self.joints
+            .iter()
+            .find(|j| j.name == joint)
+            .map(|j| j.child)
+            .ok_or_else(|| SimError::Model(format!("the model has no joint \"{joint}\"")))
+    }
+
+    /// The kicking (right) foot's links, ankle and toe: where foot-ball distances are
+    /// measured (the training environment and the evaluation share this).
+    pub fn right_foot_links(&self) -> Result<[usize; 2], SimError> {
+        Ok([
+            self.joint_child("RightAnkleRoll")?,
+            self.joint_child("RightFingersPitch")?,
+        ])
+    }
+
+    /// `(link, height)` of each fall link standing at pose `q` (thesis 4.6.1.5: a fall is
+    /// a fall link below a fraction of this).
+    pub fn fall_heights(&self, q: &[f64; JOINT_COUNT]) -> Vec<(usize, f64)> {
+        let stand = self.forward_kinematics(&self.standing_root(q), q);
+        self.fall_links.iter().map(|&l| (l, stand[l].translation.z)).collect()
+    }
+
     /// Index of a link by name.
     pub fn link_index(&self, name: &str) -> Option<usize> {
         self.links.iter().position(|l| l.name == name)
