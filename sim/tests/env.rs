@@ -156,16 +156,18 @@ fn a_fall_terminates_and_the_timeout_truncates() {
         assert!(steps < 1000);
     };
     assert!(info.terminated && !info.truncated, "{info:?}");
-    assert!(info.min_fall_ratio < 0.6);
+    // A fall link below its height, or the runtime guard's IMU tilt limit first.
+    assert!(info.min_fall_ratio < 0.6 || info.guard_fault, "{info:?}");
     assert!(info.time_s < 20.0);
     // After the end, step does nothing until reset.
     let again = env.step_into(&limp, &mut a, &mut c);
     assert_eq!(again.time_s, info.time_s);
     assert!(env.is_done());
 
-    // A short timeout from the start of the clip (both feet down) truncates exactly.
+    // A short timeout from the start of the clip (both feet down) truncates exactly. (The
+    // clip's first pose leans back: held for 0.4 s the torso passes the guard's 50 deg.)
     let ec = EnvConfig {
-        timeout_s: 0.4,
+        timeout_s: 0.2,
         rsi: false,
         ..EnvConfig::default()
     };
@@ -183,7 +185,7 @@ fn a_fall_terminates_and_the_timeout_truncates() {
         }
     };
     assert!(last.truncated && !last.terminated, "{last:?}");
-    assert_eq!(n, 10, "0.4 s at 40 ms");
+    assert_eq!(n, 5, "0.2 s at 40 ms");
 }
 
 fn rollout(env: &mut KickEnv, seed: u64, steps: usize) -> Vec<(Vec<f32>, f64, bool)> {

@@ -191,6 +191,7 @@ fn info_dict<'py>(py: Python<'py>, info: &StepInfo) -> PyResult<Bound<'py, PyDic
     d.set_item("tilt_rad", info.tilt_rad)?;
     d.set_item("min_fall_ratio", info.min_fall_ratio)?;
     d.set_item("diverged", info.diverged)?;
+    d.set_item("guard_fault", info.guard_fault)?;
     Ok(d)
 }
 
@@ -527,7 +528,7 @@ impl PyVecKickEnv {
     /// Returns a dict of arrays: `actor`, `critic`, `reward`, `terminated`,
     /// `truncated`, `final_actor`, `final_critic`, `terms` `[n, 6]` (`term_names`
     /// order), `hit`, `ball_travel_m`, `min_foot_ball_m`, `time_s`,
-    /// `reference_time_s`, `tilt_rad`, `min_fall_ratio`, `diverged` (the step's, before
+    /// `reference_time_s`, `tilt_rad`, `min_fall_ratio`, `diverged`, `guard_fault` (the step's, before
     /// any reset).
     fn step<'py>(&mut self, py: Python<'py>, actions: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
         let n = self.v.len();
@@ -556,6 +557,7 @@ impl PyVecKickEnv {
         d.set_item("tilt_rad", col(|i| i.tilt_rad))?;
         d.set_item("min_fall_ratio", col(|i| i.min_fall_ratio))?;
         d.set_item("diverged", flag(|i| i.diverged))?;
+        d.set_item("guard_fault", flag(|i| i.guard_fault))?;
         Ok(d)
     }
 

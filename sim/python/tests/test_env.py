@@ -174,7 +174,7 @@ def test_reward_terms_in_info_and_in_unit_interval():
     rng = np.random.default_rng(1)
     _, info = env.reset(seed=2)
     for k in TERM_KEYS + ["time_s", "reference_time_s", "hit", "ball_travel_m", "min_foot_ball_m",
-                          "tilt_rad", "min_fall_ratio", "diverged"]:
+                          "tilt_rad", "min_fall_ratio", "diverged", "guard_fault"]:
         assert k in info, k
     seen = []
     for _ in range(60):
@@ -200,17 +200,20 @@ def test_fall_terminates_before_timeout():
             break
     assert term and not trunc
     assert info["time_s"] < 20.0
-    assert info["min_fall_ratio"] < 0.6
+    # A fall: a fall link below its height, or the runtime guard's IMU tilt limit first.
+    assert info["min_fall_ratio"] < 0.6 or info["guard_fault"]
     assert not info["diverged"]
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(25, dtype=np.float32))
 
 
 def test_timeout_truncates():
-    env = MartaKickEnv(timeout_s=0.2, fall_fraction=0.0)
-    env.reset(seed=0)
+    env = MartaKickEnv(timeout_s=0.2, rsi=False)
+    obs, _ = env.reset(seed=0)
+    # Hold the start pose: the first 25 observations are the joints in action units.
+    hold = obs[:25].copy()
     for k in range(1, 10):
-        _, _, term, trunc, info = env.step(np.zeros(25, dtype=np.float32))
+        _, _, term, trunc, info = env.step(hold)
         if term or trunc:
             break
     assert trunc and not term and k == 5

@@ -13,7 +13,8 @@
 //! * **Episodes**: reference-state initialisation (a time drawn uniformly in the clip;
 //!   the robot is placed at the reference pose with the reference's joint and root
 //!   velocities); early termination when a fall link (`marta.toml` `fall_links`) drops
-//!   below [`EnvConfig::fall_fraction`] of its standing height; timeout
+//!   below [`EnvConfig::fall_fraction`] of its standing height, or when the runtime's
+//!   safety guard would fault (IMU tilt past 50 deg: the deployed loop stops there); timeout
 //!   [`EnvConfig::timeout_s`]; the clip loops over the episode (thesis 4.6.1). Seeded:
 //!   the same seed gives the same episode bit for bit.
 
@@ -126,6 +127,9 @@ pub struct StepInfo {
     pub truncated: bool,
     /// The simulation diverged (counted as a termination).
     pub diverged: bool,
+    /// The runtime's safety guard would fault on this step's sensor frame (a fall by
+    /// the IMU tilt): the deployed loop would stop here, so the episode terminates.
+    pub guard_fault: bool,
     /// Episode time, s (after this step).
     pub time_s: f64,
     /// Reference time, s (the RSI start plus the episode time).
@@ -473,7 +477,10 @@ impl KickEnv {
         self.info.reward = terms.total;
         self.info.min_fall_ratio = self.fall_ratio(&poses);
         self.info.tilt_rad = f64::from(tilt_rad(&self.frame.imu.orientation_wxyz));
-        self.info.terminated = self.info.min_fall_ratio < self.ec.fall_fraction;
+        // The deployed loop's guard sees this frame next cycle; its fault ends the run there.
+        let mut flags = 0;
+        self.info.guard_fault = self.guard.check(&self.frame, &mut flags).is_some();
+        self.info.terminated = self.info.min_fall_ratio < self.ec.fall_fraction || self.info.guard_fault;
         self.info.truncated = !self.info.terminated && t >= self.ec.timeout_s - 1e-9;
         self.done = self.info.terminated || self.info.truncated;
         self.prev_points = robot_state.points;

@@ -35,6 +35,7 @@ _INFO_KEYS = (
     "tilt_rad",
     "min_fall_ratio",
     "diverged",
+    "guard_fault",
 )
 
 
