@@ -12,7 +12,8 @@ through the runtime's safety guard).
 ``info`` of ``reset`` and ``step``: the six reward terms ``r_pose``, ``r_root``,
 ``r_vel``, ``r_ee``, ``r_com``, ``r_goal`` (each in [0, 1]; the reward is their weighted
 sum), ``time_s``, ``reference_time_s``, ``hit``, ``ball_travel_m``, ``min_foot_ball_m``,
-``tilt_rad``, ``min_fall_ratio``, ``diverged``.
+``tilt_rad``, ``min_fall_ratio``, ``diverged``, ``guard_fault`` (the runtime's safety guard
+would fault: the episode terminates where the deployed loop would stop).
 
 Seeding follows Gymnasium: ``reset(seed=s)`` seeds the simulator with ``s`` (the same
 seed gives the same episode bit for bit); ``reset()`` continues the environment's random
