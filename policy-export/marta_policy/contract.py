@@ -66,10 +66,17 @@ class Contract:
         raise KeyError(f"the observation has no field {name!r}: {[n for n, _ in self.obs_layout]}")
 
     @staticmethod
-    def query(rate_hz: float, reference: Path | None = DEFAULT_REFERENCE, config: Path = DEFAULT_CONFIG) -> "Contract":
+    def query(
+        rate_hz: float,
+        reference: Path | None = DEFAULT_REFERENCE,
+        config: Path = DEFAULT_CONFIG,
+        start_pose: str = "clip",
+    ) -> "Contract":
+        """The contract at a rate, for a reference clip; ``start_pose`` ``clip`` (its first
+        frame) or ``neutral``."""
         args = ["policy", "contract", "--config", str(config), "--rate", repr(float(rate_hz))]
         if reference is not None:
-            args += ["--reference", str(reference)]
+            args += ["--reference", str(reference), "--start-pose", start_pose]
         d = json.loads(run_marta(*args))
         return Contract(
             metadata=dict(d["metadata"]),

@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     rate = args.rate or train.get("rate_hz")
     if not rate:
         p.error("--rate is needed when the training's rate is not known")
-    contract = Contract.query(rate, args.reference, args.config)
+    contract = Contract.query(rate, args.reference, args.config, train.get("start_pose", "clip"))
     extra = {
         "marta.export.source": str(args.model or args.torch_actor),
         "marta.export.trainer": train.get("trainer", train.get("source", "unknown")),

@@ -110,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--residual-scale", type=float, default=0.3,
                    help="residual actions around the reference angles, this fraction of each half range (0: absolute actions)")
     p.add_argument("--timeout", type=float, default=20.0, help="episode timeout, s")
+    p.add_argument("--neutral-start", type=float, default=0.5,
+                   help="fraction of episodes that start standing in the neutral pose at phase 0, where the "
+                        "deployed loop starts the policy (its contract's start pose is then the neutral pose); "
+                        "0: reference-state initialisation only, start pose the clip's first frame")
     p.add_argument("--control-period", type=float, default=None, help="s (default: the preset's)")
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--gamma", type=float, default=0.99)
@@ -135,12 +139,14 @@ def main(argv: list[str] | None = None) -> int:
         preset=args.preset,
         timeout_s=args.timeout,
         control_period_s=args.control_period,
+        neutral_start_prob=args.neutral_start,
         config=str(args.config),
         reference=str(args.reference),
     )
     venv = MartaVecEnv(args.envs, threads=args.threads, seed=args.seed, **env_kwargs)
     rate = 1.0 / float(venv.native.control_period_s)
-    contract = Contract.query(rate, args.reference, args.config)
+    start_pose = "neutral" if args.neutral_start > 0 else "clip"
+    contract = Contract.query(rate, args.reference, args.config, start_pose)
     prior = ReferencePrior.fit(args.reference, contract) if args.residual_scale > 0 else None
     venv.prior, venv.residual_scale = prior, args.residual_scale
     meta = {
@@ -151,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         "envs": args.envs,
         "seed": args.seed,
         "residual_scale": args.residual_scale,
+        "neutral_start": args.neutral_start,
+        "start_pose": start_pose,
         "prior": prior.to_dict() if prior else None,
         "hyper": {k: getattr(args, k) for k in ("lr", "gamma", "tau", "batch", "net", "buffer", "learning_starts",
                                                  "train_freq", "gradient_steps", "timeout")},

@@ -55,7 +55,10 @@ def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path):
     assert export.main(["--model", str(tiny_run / "model.zip"), "--out", str(out), "--json"]) == 0
     m = onnx.load(str(out))
     md = {p.key: p.value for p in m.metadata_props}
-    contract = Contract.query(25.0)
+    meta = json.loads((tiny_run / "train.json").read_text())
+    assert meta["start_pose"] == "neutral", "half the episodes start standing by default"
+    contract = Contract.query(25.0, start_pose=meta["start_pose"])
+    assert md["marta.start_pose_rad"] != Contract.query(25.0).metadata["marta.start_pose_rad"]
     for k, v in contract.metadata.items():
         assert md[k] == v, k
     # The deterministic actor is exactly the SB3 policy's deterministic action.

@@ -269,3 +269,40 @@ fn presets_parse_and_bad_settings_are_refused() {
     let e = KickEnv::new(cfg, reference, bad).unwrap_err().to_string();
     assert!(e.contains("0.0125"), "{e}");
 }
+
+#[test]
+fn neutral_starts_stand_at_phase_zero_and_mix_with_rsi() {
+    let (cfg, reference) = setup();
+    let ec = EnvConfig {
+        neutral_start_prob: 0.5,
+        sim: marta_sim::SimConfig::noiseless(),
+        ..EnvConfig::default()
+    };
+    let mut env = KickEnv::new(cfg.clone(), reference.clone(), ec).unwrap();
+    let (mut a, mut c) = ([0f32; OBS_SIZE], [0f32; CRITIC_SIZE]);
+    let neutral = cfg.neutral_pose();
+    let (mut standing, mut rsi) = (0, 0);
+    for seed in 0..40 {
+        env.reset_into(Some(seed), &mut a, &mut c);
+        let at_neutral = (0..JOINT_COUNT).all(|j| (env.robot().joint_state(j).angle - neutral[j]).abs() < 1e-4);
+        if at_neutral {
+            standing += 1;
+            assert_eq!(env.last_info().reference_time_s, 0.0);
+            assert!(env.last_info().tilt_rad < 0.01);
+            // Phase 0 in the observation: sin 0, cos 1.
+            let p = marta_runtime::contract::obs_offset("phase").unwrap();
+            assert_eq!((a[p], a[p + 1]), (0.0, 1.0));
+        } else {
+            rsi += 1;
+        }
+    }
+    assert!(standing > 10 && rsi > 10, "{standing} standing, {rsi} RSI starts of 40");
+    let bad = EnvConfig {
+        neutral_start_prob: 1.5,
+        ..EnvConfig::default()
+    };
+    assert!(KickEnv::new(cfg, reference, bad)
+        .unwrap_err()
+        .to_string()
+        .contains("1.5"));
+}

@@ -55,6 +55,11 @@ pub struct ContractArgs {
     #[cfg(feature = "sim")]
     #[arg(long, conflicts_with_all = ["clip", "clip_duration"])]
     pub reference: Option<PathBuf>,
+    /// With `--reference`: the policy's start pose, the clip's first frame (`clip`) or
+    /// the robot's neutral pose (`neutral`, for policies trained to start from standing).
+    #[cfg(feature = "sim")]
+    #[arg(long, default_value = "clip", value_parser = ["clip", "neutral"], requires = "reference")]
+    pub start_pose: String,
 }
 
 /// `marta policy check`
@@ -88,7 +93,11 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
             if let Some(path) = &a.reference {
                 let r = marta_sim::motion::reference::ReferenceMotion::load(path)?;
                 r.check_robot(&cfg)?;
-                let q0 = r.frames()[0].q;
+                let q0 = if a.start_pose == "neutral" {
+                    cfg.neutral_pose()
+                } else {
+                    r.frames()[0].q
+                };
                 let start: [f64; marta_config::JOINT_COUNT] =
                     std::array::from_fn(|j| q0[j].clamp(cfg.joints[j].min_rad, cfg.joints[j].max_rad));
                 c = Contract::for_robot(&cfg, 1.0 / a.rate, &r.meta.clip_id, r.duration_s(), &start);

@@ -85,6 +85,10 @@ pub struct EnvConfig {
     pub rsi: bool,
     /// A fall link below this fraction of its standing height ends the episode.
     pub fall_fraction: f64,
+    /// Probability that an episode starts instead where the deployed loop starts a policy
+    /// whose start pose is the neutral pose: standing at rest in the neutral pose at
+    /// phase 0 (the rest of the episodes use RSI). 0: RSI only.
+    pub neutral_start_prob: f64,
     /// The simulator (its seed, torque scale and ball position are set per episode).
     pub sim: SimConfig,
 }
@@ -98,6 +102,7 @@ impl Default for EnvConfig {
             timeout_s: 20.0,
             rsi: true,
             fall_fraction: 0.6,
+            neutral_start_prob: 0.0,
             sim: SimConfig::default(),
         }
     }
@@ -225,6 +230,12 @@ impl KickEnv {
                 ec.timeout_s
             )));
         }
+        if !(0.0..=1.0).contains(&ec.neutral_start_prob) {
+            return Err(EnvError::Invalid(format!(
+                "neutral_start_prob {} must be in [0, 1]",
+                ec.neutral_start_prob
+            )));
+        }
         if !(0.0..1.0).contains(&ec.fall_fraction) {
             return Err(EnvError::Invalid(format!(
                 "fall_fraction {} must be in [0, 1)",
@@ -342,17 +353,26 @@ impl KickEnv {
             self.rng = Pcg64Mcg::seed_from_u64(s);
         }
         let duration = self.reference.duration_s();
-        self.t0 = if self.ec.rsi {
+        let neutral = self.ec.neutral_start_prob > 0.0 && self.rng.random_bool(self.ec.neutral_start_prob);
+        self.t0 = if self.ec.rsi && !neutral {
             self.rng.random_range(0.0..duration)
         } else {
             0.0
         };
         let sim_seed = self.rng.next_u64();
-        let s = self.reference.sample(self.t0);
-        let (root, q) = self.grounded(&s);
-        self.robot.reset_to(sim_seed, &root, &q);
-        let (lin, ang) = self.link_velocities(&root, &q, &s);
-        self.robot.set_link_velocities(&lin, &ang);
+        let q = if neutral {
+            let q = self.cfg.neutral_pose();
+            let root = self.model.standing_root(&q) * Isometry3::translation(0.0, 0.0, 0.0005);
+            self.robot.reset_to(sim_seed, &root, &q);
+            q
+        } else {
+            let s = self.reference.sample(self.t0);
+            let (root, q) = self.grounded(&s);
+            self.robot.reset_to(sim_seed, &root, &q);
+            let (lin, ang) = self.link_velocities(&root, &q, &s);
+            self.robot.set_link_velocities(&lin, &ang);
+            q
+        };
         self.robot.enable(true).expect("the simulator's enable cannot fail");
         let qf = q.map(|v| v as f32);
         self.guard = Guard::new(&self.cfg, self.safety.clone(), &qf);
