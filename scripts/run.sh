@@ -8,4 +8,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 1; }
 cargo build --release --locked -p marta-cli
-./target/release/marta eval --policy policies/kick.onnx --episodes 50 "$@"
+./target/release/marta eval --policy policies/kick.onnx "$@"
