@@ -306,3 +306,26 @@ fn neutral_starts_stand_at_phase_zero_and_mix_with_rsi() {
         .to_string()
         .contains("1.5"));
 }
+
+#[test]
+fn the_critic_sees_the_com_velocity() {
+    let (cfg, reference) = setup();
+    let mut env = KickEnv::new(cfg, reference, EnvConfig::default()).unwrap();
+    let (mut a, mut c) = ([0f32; OBS_SIZE], [0f32; CRITIC_SIZE]);
+    env.reset_into(Some(5), &mut a, &mut c);
+    let off: usize = marta_sim::env::CRITIC_LAYOUT
+        .iter()
+        .take_while(|(n, _)| *n != "com")
+        .map(|(_, s)| s)
+        .sum::<usize>()
+        + 3;
+    assert_eq!(&c[off..off + 3], &[0.0; 3], "zero at the start");
+    let before = env.robot().com();
+    let hold: [f32; ACTION_SIZE] = a[..ACTION_SIZE].try_into().unwrap();
+    env.step_into(&hold, &mut a, &mut c);
+    let v = (env.robot().com() - before) / env.control_period_s();
+    for i in 0..3 {
+        assert!((f64::from(c[off + i]) - v[i]).abs() < 1e-5, "{i}: {} vs {}", c[off + i], v[i]);
+    }
+    assert!(v.norm() > 1e-4, "the robot moves after an RSI start");
+}

@@ -177,6 +177,7 @@ pub struct KickEnv {
     k: u64,
     prev_points: KeypointFrame,
     prev_com: Point3<f64>,
+    com_vel: Vector3<f64>,
     ball_start: Point3<f64>,
     info: StepInfo,
     done: bool,
@@ -289,6 +290,7 @@ impl KickEnv {
             k: 0,
             prev_points: [Point3::origin(); KEYPOINT_COUNT],
             prev_com: Point3::origin(),
+            com_vel: Vector3::zeros(),
             ball_start: Point3::origin(),
             info: StepInfo::default(),
             done: true,
@@ -345,7 +347,14 @@ impl KickEnv {
     /// `None` continues its random stream. Fills the first observations.
     pub fn reset_into(&mut self, seed: Option<u64>, actor: &mut [f32; OBS_SIZE], critic: &mut [f32; CRITIC_SIZE]) {
         self.reset(seed);
-        self.observe(actor, critic);
+        self.observe_now(actor, critic);
+    }
+
+    /// Observations of the present state (after a reset, or again after the end).
+    fn observe_now(&self, actor: &mut [f32; OBS_SIZE], critic: &mut [f32; CRITIC_SIZE]) {
+        let poses = self.robot.link_poses();
+        let reference = self.reference_state(self.t0 + self.k as f64 * self.period_s);
+        self.observe(&poses, &self.points.points(&poses), &reference, actor, critic);
     }
 
     fn reset(&mut self, seed: Option<u64>) {
@@ -383,6 +392,7 @@ impl KickEnv {
         let poses = self.robot.link_poses();
         self.prev_points = self.points.points(&poses);
         self.prev_com = self.model.com(&poses);
+        self.com_vel = Vector3::zeros();
         self.ball_start = self
             .robot
             .ball_pose()
@@ -443,7 +453,7 @@ impl KickEnv {
         critic: &mut [f32; CRITIC_SIZE],
     ) -> StepInfo {
         if self.done {
-            self.observe(actor, critic);
+            self.observe_now(actor, critic);
             return self.info;
         }
         let mut proposed = [0.0f32; JOINT_COUNT];
@@ -479,7 +489,7 @@ impl KickEnv {
             .expect("the simulator's read cannot fail");
 
         let poses = self.robot.link_poses();
-        let robot_state = self.body_state(&poses);
+        let (robot_state, com) = self.body_state(&poses);
         let reference = self.reference_state(self.t0 + t);
         let ball = self.robot.ball_pose().map(|b| Point3::from(b.translation.vector));
         if let Some(b) = ball {
@@ -504,8 +514,9 @@ impl KickEnv {
         self.info.truncated = !self.info.terminated && t >= self.ec.timeout_s - 1e-9;
         self.done = self.info.terminated || self.info.truncated;
         self.prev_points = robot_state.points;
-        self.prev_com = self.model.com(&poses);
-        self.observe(actor, critic);
+        self.prev_com = com;
+        self.com_vel = robot_state.com_vel;
+        self.observe(&poses, &robot_state.points, &reference, actor, critic);
         self.info
     }
 
@@ -524,13 +535,13 @@ impl KickEnv {
     }
 
     /// The robot's true kinematic state (velocities of points and CoM differenced over
-    /// the control period).
-    fn body_state(&self, poses: &[Isometry3<f64>]) -> BodyState {
+    /// the control period), and its CoM.
+    fn body_state(&self, poses: &[Isometry3<f64>]) -> (BodyState, Point3<f64>) {
         let points = self.points.points(poses);
         let inv = 1.0 / self.period_s;
         let com = self.model.com(poses);
         let js: [_; JOINT_COUNT] = std::array::from_fn(|j| self.robot.joint_state(j));
-        BodyState {
+        let state = BodyState {
             q: js.map(|s| s.angle),
             qd: js.map(|s| s.velocity),
             root: poses[0],
@@ -540,7 +551,8 @@ impl KickEnv {
             point_vels: std::array::from_fn(|i| (points[i] - self.prev_points[i]) * inv),
             points,
             com_vel: (com - self.prev_com) * inv,
-        }
+        };
+        (state, com)
     }
 
     /// The reference's state at reference time `t`.
@@ -548,26 +560,30 @@ impl KickEnv {
         reference_state(&self.model, &self.reference, self.spec.compare, self.torso, t)
     }
 
-    /// Write the actor (contract) and critic (privileged) observations.
-    fn observe(&self, actor: &mut [f32; OBS_SIZE], critic: &mut [f32; CRITIC_SIZE]) {
+    /// Write the actor (contract) and critic (privileged) observations, from the link
+    /// poses and key points of this state and the reference state the reward used.
+    fn observe(
+        &self,
+        poses: &[Isometry3<f64>],
+        pts: &KeypointFrame,
+        reference: &BodyState,
+        actor: &mut [f32; OBS_SIZE],
+        critic: &mut [f32; CRITIC_SIZE],
+    ) {
         let t_ref = self.t0 + self.k as f64 * self.period_s;
         let phase = self.reference.phase(t_ref) as f32;
         self.builder.build(&self.frame, &self.prev_action, phase, actor);
 
-        let poses = self.robot.link_poses();
-        let s = self.reference.sample(t_ref);
-        let targets = self.reference.position_targets(&s);
-        let pts = self.points.points(&poses);
         let mut k = 0;
         let mut push = |v: f64| {
             critic[k] = v as f32;
             k += 1;
         };
         for j in 0..JOINT_COUNT {
-            push(s.q[j] - self.robot.joint_state(j).angle);
+            push(reference.q[j] - self.robot.joint_state(j).angle);
         }
         for j in 0..JOINT_COUNT {
-            push(s.qd[j] / 10.0);
+            push(reference.qd[j] / 10.0);
         }
         let torso = poses[self.torso];
         push(torso.translation.z);
@@ -585,26 +601,27 @@ impl KickEnv {
             push(v / std::f64::consts::TAU);
         }
         let pelvis = poses[0].translation.vector;
-        for v in (pelvis - s.root.translation.vector).iter() {
+        for v in (pelvis - reference.root.translation.vector).iter() {
             push(*v);
         }
         for v in self.robot.link_velocity(0).iter() {
             push(*v);
         }
-        for p in &poses {
+        for p in poses {
             push(p.translation.z);
         }
         for kp in [Keypoint::LeftAnkle, Keypoint::RightAnkle] {
-            for v in (pts[kp.index()] - targets[kp.index()]).iter() {
+            for v in (pts[kp.index()] - reference.points[kp.index()]).iter() {
                 push(*v);
             }
         }
-        let com = self.model.com(&poses);
+        let com = self.model.com(poses);
         for v in (com.coords - pelvis).iter() {
             push(*v);
         }
-        for v in ((com - self.prev_com) / self.period_s.max(1e-9)).iter() {
-            push(if self.k == 0 { 0.0 } else { *v });
+        // Zero at the start of an episode (the reference's velocities are not measured).
+        for v in self.com_vel.iter() {
+            push(*v);
         }
         let toe = pts[Keypoint::RightToe.index()];
         let (bp, bv) = match (self.robot.ball_pose(), self.robot.ball_velocity()) {
