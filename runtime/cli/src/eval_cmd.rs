@@ -33,7 +33,7 @@ use plotters::prelude::*;
 use serde::Serialize;
 
 use crate::load_config;
-use crate::policy_cmd::expected_contract;
+use crate::policy_cmd::expected_for_file;
 
 /// Torso tilt beyond which an episode does not count as upright, deg.
 const MAX_TILT_DEG: f64 = 45.0;
@@ -230,9 +230,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     if !(rate > 0.0 && rate <= 1000.0) {
         bail!("{}: rate {rate} Hz is outside (0, 1000]", a.policy.display());
     }
-    let file_contract = marta_runtime::policy::read_contract(&a.policy, &bytes)?;
-    let mut expected = expected_contract(&cfg, rate, &file_contract.reference_clip, file_contract.clip_duration_s);
-    expected.start_pose_rad = file_contract.start_pose_rad.clone();
+    let expected = expected_for_file(&cfg, rate, &a.policy, &bytes)?;
     let policy = Policy::from_bytes(&a.policy, &bytes, &expected)?;
     let contract = policy.contract().clone();
     drop(policy);

@@ -14,7 +14,7 @@ use marta_runtime::rt::{self, RtOptions};
 use marta_runtime::safety::{Guard, SafetyConfig};
 
 use crate::load_config;
-use crate::policy_cmd::expected_contract;
+use crate::policy_cmd::expected_for_file;
 
 /// Which robot to run on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -104,10 +104,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if a.seconds < 0.0 {
         bail!("--seconds must be >= 0");
     }
-    let file_contract = marta_runtime::policy::read_contract(&a.policy, &bytes)?;
-    let mut expected = expected_contract(&cfg, rate, &file_contract.reference_clip, file_contract.clip_duration_s);
-    // The start pose is the policy's to choose (within the limits, which the guard enforces).
-    expected.start_pose_rad = file_contract.start_pose_rad.clone();
+    let expected = expected_for_file(&cfg, rate, &a.policy, &bytes)?;
     // Refused here, before torque is ever enabled.
     let mut policy = Policy::from_bytes(&a.policy, &bytes, &expected)?;
 
