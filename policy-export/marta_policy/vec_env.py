@@ -22,10 +22,6 @@ from .reference import ReferencePrior
 INFO_KEYS = ("hit", "ball_travel_m", "min_foot_ball_m", "time_s")
 
 
-def _get(out: Any, key: str, index: int):
-    return out[key] if isinstance(out, dict) else out[index]
-
-
 class MartaVecEnv(VecEnv):
     """``num_envs`` kick environments; observation ``[actor | critic]``, action in [-1, 1]^25.
 
@@ -59,8 +55,7 @@ class MartaVecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         seed = self._seed
         self._seed = None  # later resets continue each environment's own stream
-        out = self.native.reset(seed)
-        actor, critic = out[0], out[1]
+        actor, critic = self.native.reset(seed)
         self._actor = np.asarray(actor, np.float32)
         return np.concatenate([actor, critic], axis=1).astype(np.float32)
 
@@ -76,15 +71,14 @@ class MartaVecEnv(VecEnv):
 
     def step_wait(self):
         out = self.native.step(np.ascontiguousarray(self._actions, np.float32))
-        actor = np.asarray(_get(out, "actor", 0), np.float32)
-        critic = np.asarray(_get(out, "critic", 1), np.float32)
-        reward = np.asarray(_get(out, "reward", 2), np.float32)
-        term = np.asarray(_get(out, "terminated", 3), bool)
-        trunc = np.asarray(_get(out, "truncated", 4), bool)
-        final_actor = np.asarray(_get(out, "final_actor", 5), np.float32)
-        final_critic = np.asarray(_get(out, "final_critic", 6), np.float32)
-        terms = np.asarray(_get(out, "terms", 7), np.float32)
-        extra = {k: np.asarray(_get(out, k, 8 + i)) for i, k in enumerate(INFO_KEYS)}
+        actor = np.asarray(out["actor"], np.float32)
+        critic = np.asarray(out["critic"], np.float32)
+        reward = np.asarray(out["reward"], np.float32)
+        term = np.asarray(out["terminated"], bool)
+        trunc = np.asarray(out["truncated"], bool)
+        final_actor = np.asarray(out["final_actor"], np.float32)
+        final_critic = np.asarray(out["final_critic"], np.float32)
+        terms = np.asarray(out["terms"], np.float32)
         self._actor = actor
         obs = np.concatenate([actor, critic], axis=1)
         dones = term | trunc
@@ -92,7 +86,7 @@ class MartaVecEnv(VecEnv):
         for i in range(self.num_envs):
             info = {f"r_{n}": float(terms[i, k]) for k, n in enumerate(self.term_names)}
             for k in INFO_KEYS:
-                info[k] = extra[k][i].item()
+                info[k] = np.asarray(out[k])[i].item()
             if dones[i]:
                 info["terminal_observation"] = np.concatenate([final_actor[i], final_critic[i]])
                 info["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
