@@ -472,9 +472,8 @@ impl KickEnv {
         let t = self.k as f64 * self.period_s;
         self.info.time_s = t;
         self.info.reference_time_s = self.t0 + t;
-        if let Err(e) = stepped {
+        if stepped.is_err() {
             // The world exploded: end the episode with no reward (never a panic).
-            let _ = e;
             self.info.diverged = true;
             self.info.terminated = true;
             self.info.reward = 0.0;
