@@ -325,7 +325,12 @@ fn the_critic_sees_the_com_velocity() {
     env.step_into(&hold, &mut a, &mut c);
     let v = (env.robot().com() - before) / env.control_period_s();
     for i in 0..3 {
-        assert!((f64::from(c[off + i]) - v[i]).abs() < 1e-5, "{i}: {} vs {}", c[off + i], v[i]);
+        assert!(
+            (f64::from(c[off + i]) - v[i]).abs() < 1e-5,
+            "{i}: {} vs {}",
+            c[off + i],
+            v[i]
+        );
     }
     assert!(v.norm() > 1e-4, "the robot moves after an RSI start");
 }
