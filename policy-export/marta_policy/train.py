@@ -173,6 +173,12 @@ def main(argv: list[str] | None = None) -> int:
         buf = ck.with_name(ck.stem.replace("sac_", "sac_replay_buffer_") + ".pkl")
         if buf.is_file():
             model.load_replay_buffer(buf)
+        else:
+            # No saved buffer (--save-buffer was off): refill it before updating again, as at
+            # the start, instead of fitting the first updates to a handful of transitions.
+            model.learning_starts = model.num_timesteps + args.learning_starts
+            meta["refill_steps"] = args.learning_starts
+            print(f"no replay buffer at {buf}: collecting {args.learning_starts} steps before updating")
         print(f"resuming from {ck} at {model.num_timesteps} steps")
         prev = json.loads((out / "train.json").read_text()) if (out / "train.json").is_file() else {}
         meta["resumed_from"] = str(ck)

@@ -42,12 +42,13 @@ def test_training_writes_logs_checkpoints_and_model(tiny_run: Path):
 
 
 def test_resume_continues_from_the_checkpoint(tiny_run: Path):
-    rc = train.main(["--steps", "400", "--envs", "2", "--batch", "64", "--out", str(tiny_run), "--no-progress",
+    rc = train.main(["--steps", "400", "--learning-starts", "100", "--envs", "2", "--batch", "64", "--out", str(tiny_run), "--no-progress",
                      "--timeout", "2", "--resume", "--checkpoint-every", "200"])
     assert rc == 0
     meta = json.loads((tiny_run / "train.json").read_text())
     assert meta["resumed_from"].endswith("_steps.zip")
     assert meta["timesteps"] >= 400
+    assert meta["refill_steps"] == 100, "no buffer was saved: it is refilled before updating"
 
 
 def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path):
