@@ -8,7 +8,7 @@
 //!
 //! Everything the cycle needs is allocated before the first cycle: the cycle itself
 //! allocates nothing (frames, observation, action, histograms and the recorder's ring
-//! are preallocated; the policy runs on the allocation-free MLP path when it can) and
+//! are preallocated; the policy runs on the allocation-free native evaluator when it can) and
 //! does no I/O beyond the [`Robot`] trait and the recorder's ring. Deadlines are absolute
 //! on the robot's clock, so there is no drift; a cycle that ends after the next deadline
 //! is an overrun, counted and flagged in the log, and the loop goes on at the next
@@ -167,7 +167,7 @@ pub struct LoopReport {
     pub phases: PhaseTimings,
     /// observe + infer + guard + record: the cycle's compute, without the bus.
     pub compute: Percentiles,
-    /// The policy backend (`mlp` or `tract`).
+    /// The policy backend (`native` or `tract`).
     pub policy_backend: String,
     /// Faults, one line each.
     pub faults: Vec<String>,

@@ -37,7 +37,7 @@ fn the_committed_test_policies_match_the_robot_config() {
 #[test]
 fn hold_runs_allocation_free_and_agrees_with_tract() {
     let mut p = Policy::load(file("hold.onnx"), &expected(100.0)).unwrap();
-    assert_eq!(p.backend(), "mlp");
+    assert_eq!(p.backend(), "native");
     assert!(p.allocation_free());
     assert!(p.parity_with_tract(32).unwrap() <= 1e-5);
     let mut a = [0.0; ACTION_SIZE];
@@ -121,4 +121,42 @@ fn a_corrupt_file_is_an_error_not_a_panic() {
     assert!(Policy::from_bytes(&file("garbage.onnx"), &garbage, &expected(100.0)).is_err());
     let missing = Policy::load(file("does_not_exist.onnx"), &expected(100.0)).unwrap_err();
     assert!(matches!(missing, PolicyError::Io { .. }));
+}
+
+/// The shipped kick policies are residual graphs (an MLP plus the reference prior, a
+/// Fourier series of the phase input): they must run on the native evaluator, without
+/// allocating in the loop, and agree with tract.
+#[test]
+fn the_shipped_residual_kicks_run_allocation_free_and_agree_with_tract() {
+    let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+    for name in ["kick.onnx", "kick-far.onnx"] {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../policies").join(name);
+        let bytes = std::fs::read(&path).unwrap();
+        let file = marta_runtime::policy::read_contract(&path, &bytes).unwrap();
+        let expected = Contract::for_robot(
+            &cfg,
+            file.control_period_s,
+            &file.reference_clip,
+            file.clip_duration_s,
+            &file.start_pose_rad.clone().try_into().unwrap(),
+        );
+        let mut p = Policy::from_bytes(&path, &bytes, &expected).unwrap();
+        assert_eq!(p.backend(), "native", "{name}");
+        assert!(p.allocation_free());
+        assert_eq!(p.widths().unwrap(), vec![OBS_SIZE, 512, 512, ACTION_SIZE], "{name}");
+        let worst = p.parity_with_tract(64).unwrap();
+        assert!(worst <= 1e-5, "{name}: {worst}");
+        // Random observations put the phase input off the unit circle; on it (here at
+        // phase 0.3, in a standing observation) the Fourier prior must agree as well.
+        let mut obs = [0.0f32; OBS_SIZE];
+        let at = marta_runtime::contract::obs_offset("phase").unwrap();
+        let angle = std::f32::consts::TAU * 0.3;
+        (obs[at], obs[at + 1]) = (angle.sin(), angle.cos());
+        let (mut a, mut b) = ([0.0; ACTION_SIZE], [0.0; ACTION_SIZE]);
+        p.infer(&obs, &mut a).unwrap();
+        p.infer_tract(&obs, &mut b).unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() <= 1e-5, "{name}: {x} vs {y}");
+        }
+    }
 }

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
 use marta_runtime::boundary::{JointTargets, Robot, SensorFrame};
-use marta_runtime::contract::{Contract, ObservationBuilder};
+use marta_runtime::contract::{Contract, ObservationBuilder, TASK_BALL_OFFSET_M};
 use marta_runtime::control::{ControlLoop, LoopConfig, LoopReport};
 use marta_runtime::policy::Policy;
 use marta_runtime::recorder::{read_log, LogHeader, Recorder};
@@ -132,10 +132,19 @@ struct Run {
 }
 
 fn run(policy: &str, seconds: f64, dry_run: bool, push_at: Option<u64>, warmup: u64) -> Run {
+    run_file(policy_file(policy), seconds, dry_run, push_at, warmup)
+}
+
+/// Run the loop on a policy file at the file's own rate, clip and start pose (the robot
+/// config's contract for them): from standing, a 0.5 s ramp, `seconds` of policy, 0.3 s hold.
+fn run_file(path: PathBuf, seconds: f64, dry_run: bool, push_at: Option<u64>, warmup: u64) -> Run {
     let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
-    let rate = 100.0;
-    let contract = Contract::for_robot(&cfg, 1.0 / rate, "", 0.0, &cfg.neutral_pose());
-    let mut policy = Policy::load(policy_file(policy), &contract).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let file = marta_runtime::policy::read_contract(&path, &bytes).unwrap();
+    let start_pose: [f64; 25] = file.start_pose_rad.clone().try_into().unwrap();
+    let period = file.control_period_s;
+    let contract = Contract::for_robot(&cfg, period, &file.reference_clip, file.clip_duration_s, &start_pose);
+    let mut policy = Policy::from_bytes(&path, &bytes, &contract).unwrap();
     let sim = SimRobot::new(Arc::new(cfg.clone()), SimConfig::default()).unwrap();
     let mut probe = Probe::new(sim, warmup);
     probe.push_at = push_at;
@@ -143,21 +152,25 @@ fn run(policy: &str, seconds: f64, dry_run: bool, push_at: Option<u64>, warmup: 
     let log = dir.path().join("run.log");
     let header = LogHeader {
         joints: cfg.joint_names().map(String::from).collect(),
-        period_s: 0.01,
+        period_s: period,
         obs_layout: String::new(),
         source: "test".into(),
     };
     let mut rec = Recorder::create(&log, &header).unwrap();
     let start = cfg.neutral_pose().map(|v| v as f32);
-    let guard = Guard::new(&cfg, SafetyConfig::new(&cfg, 0.01), &start);
-    let builder = ObservationBuilder::new(&cfg, [0.3, 0.0, 0.0]);
+    let guard = Guard::new(&cfg, SafetyConfig::new(&cfg, period), &start);
+    let builder = ObservationBuilder::new(&cfg, TASK_BALL_OFFSET_M);
     let lc = LoopConfig {
-        period_ns: 10_000_000,
+        period_ns: (period * 1e9).round() as u64,
         duration_ns: (seconds * 1e9) as u64,
         ramp_s: 0.5,
         hold_s: 0.3,
         dry_run,
-        clip_duration_s: 1.5,
+        clip_duration_s: if file.clip_duration_s > 0.0 {
+            file.clip_duration_s
+        } else {
+            1.5
+        },
         wall_clock: false,
     };
     let stop = AtomicBool::new(false);
@@ -182,7 +195,7 @@ fn a_hold_policy_keeps_marta_standing_without_allocating_per_cycle() {
     assert_eq!(r.report.cycles, 1000);
     assert_eq!(r.report.ended_by, "duration");
     assert!(r.report.faults.is_empty(), "{:?}", r.report.faults);
-    assert_eq!(r.report.policy_backend, "mlp");
+    assert_eq!(r.report.policy_backend, "native");
     let z = r.probe.sim.link_pose(0).translation.z;
     assert!(z > 0.5, "pelvis at {z} m: fell");
     assert_eq!(
@@ -199,6 +212,26 @@ fn a_hold_policy_keeps_marta_standing_without_allocating_per_cycle() {
     assert_eq!(
         log.records.len() as u64,
         r.report.ramp_cycles + r.report.cycles + r.report.hold_cycles
+    );
+}
+
+/// The shipped kick (a residual graph: MLP plus the reference prior) through one clip
+/// at its 25 Hz, after a 10-cycle warm-up: no allocation in the loop either.
+#[test]
+fn the_shipped_kick_runs_its_clip_without_allocating_per_cycle() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../policies/kick.onnx");
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let r = run_file(path, 1.53, false, None, 10);
+    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    assert_eq!(r.report.policy_backend, "native");
+    assert!(r.report.cycles >= 38, "{} policy cycles", r.report.cycles);
+    assert_eq!(
+        allocations,
+        0,
+        "{allocations} allocations in {} cycles after warm-up (the last: {} bytes, in cycle {})",
+        r.report.ramp_cycles + r.report.cycles + r.report.hold_cycles - 10,
+        LAST_SIZE.load(Ordering::Relaxed),
+        LAST_AT.load(Ordering::Relaxed)
     );
 }
 

@@ -2,7 +2,7 @@
 //!
 //! * compute: observe + infer + guard + record per cycle (everything but the bus), with a
 //!   2 x 512 MLP policy, through the real loop against the simulator (fast mode);
-//! * inference alone: the allocation-free MLP path vs tract, and onnxruntime on the same
+//! * inference alone: the allocation-free native evaluator vs tract, and onnxruntime on the same
 //!   file (`--onnxruntime`, via the project's .venv);
 //! * period jitter at the policy's rate in real-time mode against the simulator.
 
@@ -60,7 +60,7 @@ struct LoopBench {
     cycles: u64,
     compute: Percentiles,
     phases: marta_runtime::control::PhaseTimings,
-    inference_mlp: Percentiles,
+    inference_native: Percentiles,
     inference_tract: Percentiles,
     #[serde(skip_serializing_if = "Option::is_none")]
     inference_onnxruntime: Option<serde_json::Value>,
@@ -97,12 +97,12 @@ pub fn run(a: BenchLoopArgs) -> anyhow::Result<()> {
     // Inference alone.
     let mut obs = [0.1f32; OBS_SIZE];
     let mut act = [0.0f32; ACTION_SIZE];
-    let (mut h_mlp, mut h_tract) = (Histogram::new(), Histogram::new());
+    let (mut h_native, mut h_tract) = (Histogram::new(), Histogram::new());
     for k in 0..a.inferences {
         obs[k % OBS_SIZE] = (k as f32 * 0.37).sin();
         let t = Instant::now();
         policy.infer(&obs, &mut act)?;
-        h_mlp.add(t.elapsed().as_nanos() as u64);
+        h_native.add(t.elapsed().as_nanos() as u64);
         let t = Instant::now();
         policy.infer_tract(&obs, &mut act)?;
         h_tract.add(t.elapsed().as_nanos() as u64);
@@ -173,7 +173,7 @@ pub fn run(a: BenchLoopArgs) -> anyhow::Result<()> {
         cycles: fast.cycles,
         compute: fast.compute,
         phases: fast.phases,
-        inference_mlp: h_mlp.percentiles(),
+        inference_native: h_native.percentiles(),
         inference_tract: h_tract.percentiles(),
         inference_onnxruntime: ort,
         jitter_real_time: jitter,
@@ -183,8 +183,8 @@ pub fn run(a: BenchLoopArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
-            "compute per cycle p50 {:.1} us p99 {:.1} us; inference p99: mlp {:.1} us, tract {:.1} us",
-            out.compute.p50_us, out.compute.p99_us, out.inference_mlp.p99_us, out.inference_tract.p99_us
+            "compute per cycle p50 {:.1} us p99 {:.1} us; inference p99: native {:.1} us, tract {:.1} us",
+            out.compute.p50_us, out.compute.p99_us, out.inference_native.p99_us, out.inference_tract.p99_us
         );
     }
     Ok(())

@@ -102,7 +102,7 @@ enum BenchCommand {
     /// virtual buses with wire-time emulation.
     #[cfg(feature = "sim")]
     Bus(bench_bus::BenchBusArgs),
-    /// Per-cycle compute with a 2 x 512 MLP policy, inference (MLP path, tract,
+    /// Per-cycle compute with a 2 x 512 MLP policy, inference (native evaluator, tract,
     /// onnxruntime), and period jitter in real-time mode against the simulator.
     #[cfg(feature = "sim")]
     Loop(bench_loop::BenchLoopArgs),

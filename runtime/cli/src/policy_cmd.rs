@@ -154,7 +154,7 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
             expected.reference_clip = policy.contract().reference_clip.clone();
             let parity = policy.parity_with_tract(64)?;
             println!(
-                "{}: contract v{} ok at {rate} Hz, clip \"{}\", backend {} {:?}, |mlp - tract| <= {parity:e}",
+                "{}: contract v{} ok at {rate} Hz, clip \"{}\", backend {} {:?}, |native - tract| <= {parity:e}",
                 a.policy.display(),
                 policy.contract().version,
                 policy.contract().reference_clip,
