@@ -14,7 +14,9 @@ Accepted inputs:
 
 Parity: torch, onnxruntime and the Rust runtime (``marta policy infer``) on the same
 observations (rollouts of the simulator plus random ones); the maximum absolute
-difference must be <= ``--tol`` (1e-5).
+difference must be <= ``--tol`` (1e-5). ``--check FILE`` re-checks an exported file
+without its torch model (onnxruntime vs the Rust runtime, and the runtime's contract
+check), e.g. after a change of the runtime's evaluator or for a file from another exporter.
 """
 
 from __future__ import annotations
@@ -172,12 +174,11 @@ def parity_observations(contract: Contract, n_rollout: int, n_random: int, seed:
     return np.stack(rows).astype(np.float32)
 
 
-def parity(actor: DeterministicActor, path: Path, obs: np.ndarray, config: Path) -> dict:
-    """Max |difference| between torch, onnxruntime and the Rust runtime."""
+def parity(actor: DeterministicActor | None, path: Path, obs: np.ndarray, config: Path) -> dict:
+    """Max |difference| between torch (when an actor is given), onnxruntime and the Rust
+    runtime."""
     import onnxruntime as ort
 
-    with th.no_grad():
-        a_torch = actor(th.from_numpy(obs)).numpy()
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     a_ort = sess.run(["action"], {"obs": obs})[0]
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
@@ -186,13 +187,24 @@ def parity(actor: DeterministicActor, path: Path, obs: np.ndarray, config: Path)
     rust = json.loads(run_marta("policy", "infer", "--policy", str(path), "--obs", obs_file, "--config", str(config)))
     Path(obs_file).unlink()
     a_rust = np.array(rust["actions"], np.float32)
-    return {
-        "observations": int(obs.shape[0]),
-        "torch_vs_onnxruntime": float(np.abs(a_torch - a_ort).max()),
-        "torch_vs_rust": float(np.abs(a_torch - a_rust).max()),
-        "onnxruntime_vs_rust": float(np.abs(a_ort - a_rust).max()),
-        "rust_backend": rust["backend"],
-    }
+    report = {"observations": int(obs.shape[0])}
+    if actor is not None:
+        with th.no_grad():
+            a_torch = actor(th.from_numpy(obs)).numpy()
+        report["torch_vs_onnxruntime"] = float(np.abs(a_torch - a_ort).max())
+        report["torch_vs_rust"] = float(np.abs(a_torch - a_rust).max())
+    report["onnxruntime_vs_rust"] = float(np.abs(a_ort - a_rust).max())
+    report["rust_backend"] = rust["backend"]
+    return report
+
+
+def file_rate_hz(path: Path) -> float:
+    """The control rate an exported file declares (its ``marta.control_period_s``)."""
+    model = onnx.load(str(path), load_external_data=False)
+    meta = {p.key: p.value for p in model.metadata_props}
+    if "marta.control_period_s" not in meta:
+        raise ValueError(f"{path}: no marta.control_period_s in the metadata (not a marta policy file)")
+    return 1.0 / float(meta["marta.control_period_s"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -200,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--model", type=Path, help="SB3 SAC checkpoint (.zip) from marta-train")
     src.add_argument("--torch-actor", type=Path, help="torch nn.Module or rlkit TanhGaussianPolicy state dict")
-    p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    src.add_argument("--check", type=Path, help="re-check an exported .onnx (onnxruntime vs Rust, contract)")
+    p.add_argument("--out", type=Path, help="the .onnx file to write (not with --check)")
     p.add_argument("--rate", type=float, help="control rate, Hz (default: the training's)")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     p.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
@@ -210,6 +223,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-parity", action="store_true")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     args = p.parse_args(argv)
+    if args.check is not None:
+        if args.out is not None:
+            p.error("--check reads a file; --out is for --model or --torch-actor")
+        return check_file(args)
+    if args.out is None:
+        p.error("--out is required with --model or --torch-actor")
 
     actor, train = load_actor(args)
     rate = args.rate or train.get("rate_hz")
@@ -232,17 +251,47 @@ def main(argv: list[str] | None = None) -> int:
         worst = max(par["torch_vs_onnxruntime"], par["torch_vs_rust"], par["onnxruntime_vs_rust"])
         ok = worst <= args.tol
         report["parity_ok"] = ok
-    check = run_marta("policy", "check", "--policy", str(args.out), "--config", str(args.config)).strip()
+    return finish(args, args.out, report, ok, f"wrote {args.out} ({rate} Hz, residual: {report['residual']})")
+
+
+def check_file(args: argparse.Namespace) -> int:
+    """``--check FILE``: onnxruntime vs the Rust runtime on the parity observations at the
+    file's rate, then the runtime's contract check (which refuses a mismatched file)."""
+    if not args.check.is_file():
+        print(f"marta-export: {args.check}: no such file", file=sys.stderr)
+        return 2
+    try:
+        rate = file_rate_hz(args.check)
+    except Exception as e:  # onnx's DecodeError for a file that is not ONNX, or no contract
+        print(f"marta-export: {args.check}: {e}", file=sys.stderr)
+        return 2
+    contract = Contract.query(rate, args.reference, args.config)
+    report = {"onnx": str(args.check), "rate_hz": rate}
+    obs = parity_observations(contract, args.parity_rollout, args.parity_random, seed=1)
+    report["parity"] = parity(None, args.check, obs, args.config)
+    ok = report["parity"]["onnxruntime_vs_rust"] <= args.tol
+    report["parity_ok"] = ok
+    return finish(args, args.check, report, ok, f"checked {args.check} ({rate:g} Hz)")
+
+
+def finish(args: argparse.Namespace, path: Path, report: dict, ok: bool, headline: str) -> int:
+    """The runtime's contract check of ``path``, then the report (text or JSON)."""
+    try:
+        check = run_marta("policy", "check", "--policy", str(path), "--config", str(args.config)).strip()
+    except RuntimeError as e:  # the runtime refuses the file: say why, as the runtime said it
+        print(f"marta-export: the runtime refuses {path}: {e}", file=sys.stderr)
+        return 1
     report["runtime_check"] = check
     if args.json:
         print(json.dumps(report, indent=2))
     else:
-        print(f"wrote {args.out} ({rate} Hz, residual: {report['residual']})")
+        print(headline)
         if "parity" in report:
             par = report["parity"]
+            pairs = [("torch-ort", "torch_vs_onnxruntime"), ("torch-rust", "torch_vs_rust"), ("ort-rust", "onnxruntime_vs_rust")]
+            figures = ", ".join(f"{name} {par[key]:.2e}" for name, key in pairs if key in par)
             print(
-                f"parity over {par['observations']} observations: torch-ort {par['torch_vs_onnxruntime']:.2e}, "
-                f"torch-rust {par['torch_vs_rust']:.2e}, ort-rust {par['onnxruntime_vs_rust']:.2e} "
+                f"parity over {par['observations']} observations: {figures} "
                 f"(rust backend {par['rust_backend']}) -> {'ok' if ok else 'FAILED'} (tol {args.tol:g})"
             )
         print(check)

@@ -51,9 +51,16 @@ def test_resume_continues_from_the_checkpoint(tiny_run: Path):
     assert meta["refill_steps"] == 100, "no buffer was saved: it is refilled before updating"
 
 
-def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path):
+def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     out = tmp_path / "kick.onnx"
     assert export.main(["--model", str(tiny_run / "model.zip"), "--out", str(out), "--json"]) == 0
+    exported = json.loads(capsys.readouterr().out)
+    assert exported["parity_ok"] and exported["parity"]["rust_backend"] == "native", exported
+    # Re-checked from the file alone (no torch model), as a user of another exporter would.
+    assert export.main(["--check", str(out), "--json", "--parity-rollout", "30", "--parity-random", "10"]) == 0
+    checked = json.loads(capsys.readouterr().out)
+    assert checked["parity"]["observations"] == 40 and "torch_vs_rust" not in checked["parity"]
+    assert checked["parity"]["onnxruntime_vs_rust"] <= 1e-5 and checked["rate_hz"] == 25.0, checked
     m = onnx.load(str(out))
     md = {p.key: p.value for p in m.metadata_props}
     meta = json.loads((tiny_run / "train.json").read_text())
@@ -93,7 +100,7 @@ def test_rlkit_state_dict_exports(tmp_path: Path):
     out = tmp_path / "rlkit.onnx"
     assert export.main(["--torch-actor", str(src), "--rate", "25", "--out", str(out), "--parity-rollout", "30"]) == 0
     check = run_marta("policy", "check", "--policy", str(out))
-    assert "ok at 25 Hz" in check and "mlp" in check, check
+    assert "ok at 25 Hz" in check and "backend native" in check, check
 
 
 def test_bad_inputs_are_refused(tmp_path: Path):
@@ -103,3 +110,10 @@ def test_bad_inputs_are_refused(tmp_path: Path):
         export.main(["--torch-actor", str(bad), "--rate", "25", "--out", str(tmp_path / "x.onnx")])
     with pytest.raises(RuntimeError, match="no-such"):
         run_marta("policy", "check", "--policy", str(tmp_path / "no-such.onnx"))
+    # --check: a missing file and a file that is not a policy are errors (exit 2), not tracebacks.
+    assert export.main(["--check", str(tmp_path / "no-such.onnx")]) == 2
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"\x08\x01not an onnx model")
+    assert export.main(["--check", str(garbage)]) == 2
+    with pytest.raises(SystemExit):
+        export.main(["--check", str(garbage), "--out", str(tmp_path / "y.onnx")])
