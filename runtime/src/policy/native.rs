@@ -780,6 +780,16 @@ mod tests {
         }
     }
 
+    fn int_tensor(name: &str, dims: &[i64], data: &[i64]) -> pb::TensorProto {
+        pb::TensorProto {
+            name: name.into(),
+            dims: dims.to_vec(),
+            data_type: 7,
+            int64_data: data.to_vec(),
+            ..Default::default()
+        }
+    }
+
     fn node(op: &str, inputs: &[&str], output: &str) -> pb::NodeProto {
         pb::NodeProto {
             op_type: op.into(),
@@ -787,6 +797,17 @@ mod tests {
             output: vec![output.into()],
             ..Default::default()
         }
+    }
+
+    /// `node` with one integer attribute.
+    fn node_with(op: &str, inputs: &[&str], output: &str, attr: &str, i: i64) -> pb::NodeProto {
+        let mut n = node(op, inputs, output);
+        n.attribute.push(pb::AttributeProto {
+            name: attr.into(),
+            i,
+            ..Default::default()
+        });
+        n
     }
 
     fn value(name: &str) -> pb::ValueInfoProto {
@@ -804,16 +825,7 @@ mod tests {
             .map(|k| ((k % 7) as f32 - 3.0) * 0.01)
             .collect();
         let b: Vec<f32> = (0..ACTION_SIZE).map(|k| k as f32 * 0.1).collect();
-        let mut shape = tensor("shape", &[2], &[]);
-        (shape.data_type, shape.int64_data) = (7, vec![1, -1]);
-        let mut idx = tensor("idx", &[], &[]);
-        (idx.data_type, idx.int64_data) = (7, vec![0]);
-        let mut gather = node("Gather", &["obs", "idx"], "x0");
-        gather.attribute.push(pb::AttributeProto {
-            name: "axis".into(),
-            i: 1,
-            ..Default::default()
-        });
+        let gather = node_with("Gather", &["obs", "idx"], "x0", "axis", 1);
         let graph = pb::GraphProto {
             input: vec![value("obs")],
             output: vec![value("y")],
@@ -821,8 +833,8 @@ mod tests {
                 tensor("W", &[OBS_SIZE as i64, ACTION_SIZE as i64], &w),
                 tensor("b", &[ACTION_SIZE as i64], &b),
                 tensor("two", &[], &[2.0]),
-                shape,
-                idx,
+                int_tensor("shape", &[2], &[1, -1]),
+                int_tensor("idx", &[], &[0]),
             ],
             node: vec![
                 node("Flatten", &["obs"], "f"),
@@ -863,17 +875,7 @@ mod tests {
         let h = 8;
         let w1: Vec<f32> = (0..h * OBS_SIZE).map(|k| ((k % 5) as f32 - 2.0) * 0.02).collect();
         let w2: Vec<f32> = (0..ACTION_SIZE * h).map(|k| ((k % 3) as f32 - 1.0) * 0.1).collect();
-        let mut shape = tensor("shape", &[2], &[]);
-        (shape.data_type, shape.int64_data) = (7, vec![1, -1]);
-        let gemm = |inputs: &[&str], out: &str| {
-            let mut n = node("Gemm", inputs, out);
-            n.attribute.push(pb::AttributeProto {
-                name: "transB".into(),
-                i: 1,
-                ..Default::default()
-            });
-            n
-        };
+        let gemm = |inputs: &[&str], out: &str| node_with("Gemm", inputs, out, "transB", 1);
         let graph = pb::GraphProto {
             input: vec![value("obs")],
             output: vec![value("y")],
@@ -882,7 +884,7 @@ mod tests {
                 tensor("b1", &[h as i64], &[0.25; 8]),
                 tensor("w2", &[ACTION_SIZE as i64, h as i64], &w2),
                 tensor("b", &[ACTION_SIZE as i64], &[0.25; ACTION_SIZE]),
-                shape,
+                int_tensor("shape", &[2], &[1, -1]),
             ],
             node: vec![
                 node("Identity", &["b"], "b2"),
