@@ -357,6 +357,22 @@ impl Contract {
         }
     }
 
+    /// The contract the robot `cfg` expects, at `control_period_s`, of a policy file whose
+    /// own contract is `file`: the robot's, with the file's reference clip, clip duration
+    /// and start pose (the start pose is the policy's to choose, within the limits the
+    /// guard enforces).
+    pub fn for_policy_file(cfg: &RobotConfig, control_period_s: f64, file: &Contract) -> Self {
+        let mut c = Self::for_robot(
+            cfg,
+            control_period_s,
+            &file.reference_clip,
+            file.clip_duration_s,
+            &cfg.neutral_pose(),
+        );
+        c.start_pose_rad = file.start_pose_rad.clone();
+        c
+    }
+
     /// As `(key, value)` strings for ONNX `metadata_props`.
     pub fn to_metadata(&self) -> Vec<(String, String)> {
         let limits: Vec<String> = self

@@ -133,13 +133,7 @@ fn the_shipped_residual_kicks_run_allocation_free_and_agree_with_tract() {
         let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../policies").join(name);
         let bytes = std::fs::read(&path).unwrap();
         let file = marta_runtime::policy::read_contract(&path, &bytes).unwrap();
-        let expected = Contract::for_robot(
-            &cfg,
-            file.control_period_s,
-            &file.reference_clip,
-            file.clip_duration_s,
-            &file.start_pose_rad.clone().try_into().unwrap(),
-        );
+        let expected = Contract::for_policy_file(&cfg, file.control_period_s, &file);
         let mut p = Policy::from_bytes(&path, &bytes, &expected).unwrap();
         assert_eq!(p.backend(), "native", "{name}");
         assert!(p.allocation_free());

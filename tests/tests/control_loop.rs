@@ -141,9 +141,8 @@ fn run_file(path: PathBuf, seconds: f64, dry_run: bool, push_at: Option<u64>, wa
     let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
     let bytes = std::fs::read(&path).unwrap();
     let file = marta_runtime::policy::read_contract(&path, &bytes).unwrap();
-    let start_pose: [f64; 25] = file.start_pose_rad.clone().try_into().unwrap();
     let period = file.control_period_s;
-    let contract = Contract::for_robot(&cfg, period, &file.reference_clip, file.clip_duration_s, &start_pose);
+    let contract = Contract::for_policy_file(&cfg, period, &file);
     let mut policy = Policy::from_bytes(&path, &bytes, &contract).unwrap();
     let sim = SimRobot::new(Arc::new(cfg.clone()), SimConfig::default()).unwrap();
     let mut probe = Probe::new(sim, warmup);

@@ -21,7 +21,6 @@ use marta_runtime::safety::{Guard, SafetyConfig};
 use serde::Serialize;
 
 use crate::load_config;
-use crate::policy_cmd::expected_contract;
 
 /// `marta bench loop`
 #[derive(Debug, Args)]
@@ -89,9 +88,7 @@ pub fn run(a: BenchLoopArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| repo_root().join("runtime/tests/policies/mlp_2x512.onnx"));
     let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let rate = crate::policy_cmd::peek_rate(&path, &bytes, &cfg)?;
-    let file = marta_runtime::policy::read_contract(&path, &bytes)?;
-    let mut expected = expected_contract(&cfg, rate, &file.reference_clip, file.clip_duration_s);
-    expected.start_pose_rad = file.start_pose_rad.clone();
+    let expected = crate::policy_cmd::expected_for_file(&cfg, rate, &path, &bytes)?;
     let mut policy = Policy::from_bytes(&path, &bytes, &expected)?;
 
     // Inference alone.

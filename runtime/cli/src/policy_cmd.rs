@@ -81,9 +81,8 @@ pub fn expected_contract(cfg: &marta_config::RobotConfig, rate_hz: f64, clip: &s
     Contract::for_robot(cfg, 1.0 / rate_hz, clip, clip_duration_s, &cfg.neutral_pose())
 }
 
-/// The contract the robot expects of the policy file `bytes` at `rate_hz`: the robot's,
-/// with the file's own reference clip, clip duration and start pose (the start pose is
-/// the policy's to choose, within the limits the guard enforces).
+/// The contract the robot expects of the policy file `bytes` at `rate_hz`
+/// ([`Contract::for_policy_file`]).
 pub fn expected_for_file(
     cfg: &marta_config::RobotConfig,
     rate_hz: f64,
@@ -91,9 +90,7 @@ pub fn expected_for_file(
     bytes: &[u8],
 ) -> anyhow::Result<Contract> {
     let file = marta_runtime::policy::read_contract(path, bytes)?;
-    let mut expected = expected_contract(cfg, rate_hz, &file.reference_clip, file.clip_duration_s);
-    expected.start_pose_rad = file.start_pose_rad;
-    Ok(expected)
+    Ok(Contract::for_policy_file(cfg, 1.0 / rate_hz, &file))
 }
 
 /// Run a `marta policy` command.
