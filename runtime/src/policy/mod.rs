@@ -2,7 +2,7 @@
 //! run once per cycle.
 //!
 //! Loading follows tract's minimal path once at start-up: parse the ONNX file, read the
-//! contract from its metadata (`model.properties["onnx.metadata_props.<key>"]`), refuse a
+//! contract from its metadata (`metadata_props`), refuse a
 //! mismatch with the robot config (before torque is ever enabled), fix the input to
 //! `[1, OBS_SIZE]` f32, check the output is `[1, ACTION_SIZE]`, optimise, make runnable.
 //!
@@ -82,6 +82,11 @@ pub fn read_contract(path: &Path, bytes: &[u8]) -> Result<Contract, PolicyError>
     let proto = tract_onnx::onnx()
         .proto_model_for_read(&mut &bytes[..])
         .map_err(|e| onnx_err(path, e))?;
+    contract_of(path, &proto)
+}
+
+/// The contract in a parsed file's `metadata_props`.
+fn contract_of(path: &Path, proto: &tract_onnx::pb::ModelProto) -> Result<Contract, PolicyError> {
     Contract::from_metadata(|key| {
         proto
             .metadata_props
@@ -145,22 +150,9 @@ impl Policy {
         let proto = onnx
             .proto_model_for_read(&mut &bytes[..])
             .map_err(|e| onnx_err(path, e))?;
-        // build tract's inference model (it carries the metadata as properties)
+        // build tract's inference model
         let model = onnx.model_for_proto_model(&proto).map_err(|e| onnx_err(path, e))?;
-        let get = |key: &str| {
-            model
-                .properties
-                .get(&format!("onnx.metadata_props.{key}"))
-                .and_then(|t| {
-                    t.try_as_plain_ram()
-                        .ok()
-                        .and_then(|v| v.to_scalar::<String>().ok().cloned())
-                })
-        };
-        let contract = Contract::from_metadata(get).map_err(|source| PolicyError::Metadata {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let contract = contract_of(path, &proto)?;
         let differences = contract.differences(expected);
         if !differences.is_empty() {
             return Err(PolicyError::Mismatch {
