@@ -532,18 +532,7 @@ impl<'g> Builder<'g> {
                 if inputs != x.shape[1] || outputs > MAX_WIDTH {
                     return None;
                 }
-                let raw = floats(w)?;
-                let mut wm = vec![0.0; inputs * outputs];
-                for o in 0..outputs {
-                    for i in 0..inputs {
-                        let v = if trans_b {
-                            raw[o * inputs + i]
-                        } else {
-                            raw[i * outputs + o]
-                        };
-                        wm[o * inputs + i] = alpha * v;
-                    }
-                }
+                let wm = dense_rows(&floats(w)?, inputs, outputs, trans_b, alpha);
                 let b = match input(2) {
                     Some(c) => {
                         let bv = self.const_input(&c)?;
@@ -567,13 +556,7 @@ impl<'g> Builder<'g> {
                     return None;
                 }
                 let outputs = wd[1];
-                let raw = floats(w)?;
-                let mut wm = vec![0.0; inputs * outputs];
-                for o in 0..outputs {
-                    for i in 0..inputs {
-                        wm[o * inputs + i] = raw[i * outputs + o];
-                    }
-                }
+                let wm = dense_rows(&floats(w)?, inputs, outputs, false, 1.0);
                 let mut shape = x.shape.clone();
                 *shape.last_mut()? = outputs;
                 self.dense(out, &x, shape, wm, vec![0.0; outputs], inputs, outputs, chain)
@@ -609,6 +592,24 @@ impl<'g> Builder<'g> {
         });
         Some(())
     }
+}
+
+/// A weight initialiser as the row-major `outputs x inputs` matrix `Op::Dense` reads,
+/// scaled by `alpha`: stored `inputs x outputs` (MatMul, Gemm) unless `transposed`
+/// (Gemm's `transB`, torch's layout).
+fn dense_rows(raw: &[f32], inputs: usize, outputs: usize, transposed: bool, alpha: f32) -> Vec<f32> {
+    let mut w = vec![0.0; inputs * outputs];
+    for o in 0..outputs {
+        for i in 0..inputs {
+            let v = if transposed {
+                raw[o * inputs + i]
+            } else {
+                raw[i * outputs + o]
+            };
+            w[o * inputs + i] = alpha * v;
+        }
+    }
+    w
 }
 
 /// Numpy broadcasting of two static shapes.
