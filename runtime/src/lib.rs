@@ -5,6 +5,7 @@
 //! * [`um7`]: the Redshift Labs UM7 IMU's binary packet protocol.
 //! * [`drivers`]: `DynamixelRobot` (servo buses, UM7, foot boards), provisioning, the bus budget.
 //! * [`foot_board`]: the foot-board host driver.
+//! * [`gains`]: servo stiffness schedules ([`gains::GainProfile`]) a reference carries.
 #![deny(missing_docs)]
 
 pub mod boundary;
@@ -13,6 +14,7 @@ pub mod control;
 pub mod drivers;
 pub mod dynamixel;
 pub mod foot_board;
+pub mod gains;
 pub mod policy;
 pub mod recorder;
 pub mod rt;

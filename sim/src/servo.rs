@@ -95,6 +95,27 @@ impl Servo {
         self.joint.ticks_to_rad(self.joint.rad_to_ticks(angle))
     }
 
+    /// Set the P gain register (MX-series PID servos; Kp = P / 8), as a running servo
+    /// takes a write to address 28. Returns false, changing nothing, for a compliance
+    /// servo (AX-12), which has no P gain.
+    pub fn set_p_gain(&mut self, p_gain: u8) -> bool {
+        match &mut self.joint.gains {
+            ServoGains::Pid { p, .. } => {
+                *p = p_gain;
+                true
+            }
+            ServoGains::Compliance { .. } => false,
+        }
+    }
+
+    /// The P gain register in force (`None` for a compliance servo).
+    pub fn p_gain(&self) -> Option<u8> {
+        match self.joint.gains {
+            ServoGains::Pid { p, .. } => Some(p),
+            ServoGains::Compliance { .. } => None,
+        }
+    }
+
     /// Stall torque with the scale applied, N m.
     pub fn stall_torque(&self) -> f64 {
         self.joint.motor.stall_torque_nm * self.torque_scale
@@ -179,6 +200,20 @@ mod tests {
         assert!((s.goal_rad() - s.joint().max_rad).abs() <= s.joint().servo.rad_per_tick());
         s.set_goal_rad(f64::NAN);
         assert!((s.goal_rad() - s.joint().max_rad).abs() <= s.joint().servo.rad_per_tick());
+    }
+
+    #[test]
+    fn a_p_gain_write_takes_effect_at_once() {
+        let mut s = Servo::new(&knee());
+        s.torque_on = true;
+        s.set_goal_rad(0.0);
+        let tick = s.joint().servo.rad_per_tick();
+        let soft = s.command(-16.0 * tick, 1e-3).target_vel;
+        assert!(s.set_p_gain(128));
+        assert_eq!(s.p_gain(), Some(128));
+        let stiff = s.command(-16.0 * tick, 1e-3).target_vel;
+        // The knee ships at P = 64 (I = D = 0 or small): twice the P, twice the duty.
+        assert!((stiff / soft - 2.0).abs() < 0.05, "{soft} -> {stiff}");
     }
 
     #[test]
