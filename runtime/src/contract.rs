@@ -40,6 +40,26 @@ use crate::boundary::SensorFrame;
 /// Version of this contract; bumped whenever the layout, scaling or mapping changes.
 pub const CONTRACT_VERSION: u32 = 1;
 
+/// The fastest control rate the runtime runs a policy at, Hz (a period of at least 1 ms):
+/// one cycle's bus traffic for 25 servos takes about a millisecond at 1 Mbps (DESIGN §8),
+/// so a faster policy could never get fresh joint readings.
+pub const MAX_RATE_HZ: f64 = 1000.0;
+
+/// How far a start pose value may lie outside its joint's limits, rad: the metadata
+/// writes poses with 6 decimals, so a pose clamped to a limit may round 5e-7 past it (the
+/// guard clamps it back onto the limit).
+pub const START_POSE_TOLERANCE_RAD: f64 = 1e-6;
+
+/// The one check of a control rate (Hz) used by every command that runs or checks a
+/// policy: finite and in (0, [`MAX_RATE_HZ`]]. NaN fails.
+pub fn check_rate_hz(rate_hz: f64) -> Result<(), ContractError> {
+    if rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ {
+        Ok(())
+    } else {
+        Err(ContractError::Rate { rate_hz })
+    }
+}
+
 /// One named block of the observation vector.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ObsField {
@@ -153,7 +173,7 @@ impl ActionMap {
     }
 
     /// Goal positions (rad) of an action; `a` is clamped to [-1, 1] first (NaN stays NaN
-    /// for the safety layer to see).
+    /// for the safety layer to see: `f32::clamp` propagates it).
     pub fn to_targets(&self, a: &[f32; ACTION_SIZE], out: &mut [f32; JOINT_COUNT]) {
         for j in 0..JOINT_COUNT {
             out[j] = self.centre[j] + self.half_range[j] * a[j].clamp(-1.0, 1.0);
@@ -236,14 +256,17 @@ impl ObservationBuilder {
 
 /// The unit gravity direction (world -z) in the sensor frame of an orientation
 /// `q = [w, x, y, z]` (world from sensor): `R^T (0, 0, -1)`.
+///
+/// An orientation that is not a rotation (a NaN or infinite component, or all zeros)
+/// gives NaN on every axis: it never reads as upright, so the policy's observation and
+/// the guard's fall check both see that the IMU has no answer.
 pub fn gravity_in_sensor(q: &[f32; 4]) -> [f32; 3] {
     let [w, x, y, z] = *q;
     let n = (w * w + x * x + y * y + z * z).sqrt();
-    let (w, x, y, z) = if n > 0.0 {
-        (w / n, x / n, y / n, z / n)
-    } else {
-        (1.0, 0.0, 0.0, 0.0)
-    };
+    if !(n > 0.0 && n.is_finite()) {
+        return [f32::NAN; 3];
+    }
+    let (w, x, y, z) = (w / n, x / n, y / n, z / n);
     // Third row of R (world z in sensor coordinates is R^T e_z = third row of R).
     let r20 = 2.0 * (x * z - w * y);
     let r21 = 2.0 * (y * z + w * x);
@@ -397,55 +420,93 @@ impl Contract {
     }
 
     /// Parse from metadata; `get(key)` returns the value of a key.
+    ///
+    /// Every number is read strictly, and a value that is not what its key holds is
+    /// refused, never read as something else: the version and the action size are whole
+    /// numbers (`"1.9"` is not version 1); the control period is finite and at least
+    /// `1 / MAX_RATE_HZ` s; the clip duration (absent: 0, no clip) is finite and >= 0
+    /// (`"long"` is not 0, NaN is not a duration); the joint limits are finite. The start
+    /// pose's values only have to be numbers here: [`Contract::differences`] checks them
+    /// against the robot's limits and for finiteness, naming the joint.
     pub fn from_metadata(get: impl Fn(&str) -> Option<String>) -> Result<Self, ContractError> {
         let need = |k: &str| get(k).ok_or_else(|| ContractError::Missing(k.to_string()));
-        let num = |k: &str| -> Result<f64, ContractError> {
-            let v = need(k)?;
-            v.trim().parse().map_err(|_| ContractError::Malformed {
-                key: k.to_string(),
-                value: v,
-            })
+        let invalid = |k: &str, v: &str, why: &str| ContractError::Invalid {
+            key: k.to_string(),
+            value: v.to_string(),
+            why: why.to_string(),
         };
-        let list = |k: &str| -> Result<Vec<f64>, ContractError> {
+        let whole = |k: &str| -> Result<u64, ContractError> {
             let v = need(k)?;
-            if v.is_empty() {
-                return Ok(Vec::new());
+            v.trim().parse().map_err(|_| invalid(k, &v, "not a whole number"))
+        };
+        let number = |k: &str, v: &str| -> Result<f64, ContractError> {
+            v.trim().parse().map_err(|_| invalid(k, v, "not a number"))
+        };
+        let finite = |k: &str, v: &str| -> Result<f64, ContractError> {
+            let x = number(k, v)?;
+            if x.is_finite() {
+                Ok(x)
+            } else {
+                Err(invalid(k, v, "not a finite number"))
             }
-            v.split(',')
-                .map(|x| {
-                    x.trim().parse().map_err(|_| ContractError::Malformed {
-                        key: k.to_string(),
-                        value: v.clone(),
-                    })
-                })
-                .collect()
+        };
+        let version = whole(keys::VERSION)?;
+        let action_size = whole(keys::ACTION_SIZE)?;
+        let period_text = need(keys::CONTROL_PERIOD)?;
+        let control_period_s = finite(keys::CONTROL_PERIOD, &period_text)?;
+        if !(control_period_s >= 1.0 / MAX_RATE_HZ) {
+            return Err(invalid(
+                keys::CONTROL_PERIOD,
+                &period_text,
+                &format!(
+                    "the control period must be at least {} s (at most {MAX_RATE_HZ} Hz)",
+                    1.0 / MAX_RATE_HZ
+                ),
+            ));
+        }
+        let clip_duration_s = match get(keys::CLIP_DURATION) {
+            None => 0.0,
+            Some(v) => {
+                let d = finite(keys::CLIP_DURATION, &v)?;
+                if !(d >= 0.0) {
+                    return Err(invalid(keys::CLIP_DURATION, &v, "a clip duration is >= 0 s"));
+                }
+                d
+            }
+        };
+        let pose_text = need(keys::START_POSE)?;
+        let start_pose_rad = if pose_text.trim().is_empty() {
+            Vec::new()
+        } else {
+            pose_text
+                .split(',')
+                .map(|x| number(keys::START_POSE, x))
+                .collect::<Result<Vec<_>, _>>()?
         };
         let limits = need(keys::JOINT_LIMITS)?
             .split(',')
             .filter(|s| !s.is_empty())
             .map(|pair| {
-                let mut it = pair.split(':').map(|x| x.trim().parse::<f64>());
+                let mut it = pair.split(':');
                 match (it.next(), it.next(), it.next()) {
-                    (Some(Ok(a)), Some(Ok(b)), None) => Ok([a, b]),
-                    _ => Err(ContractError::Malformed {
-                        key: keys::JOINT_LIMITS.to_string(),
-                        value: pair.to_string(),
-                    }),
+                    (Some(a), Some(b), None) => Ok([finite(keys::JOINT_LIMITS, a)?, finite(keys::JOINT_LIMITS, b)?]),
+                    _ => Err(invalid(keys::JOINT_LIMITS, pair, "not a min:max pair")),
                 }
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Contract {
-            version: num(keys::VERSION)? as u32,
+            version: u32::try_from(version).map_err(|_| invalid(keys::VERSION, &version.to_string(), "too large"))?,
             obs_layout: need(keys::OBS_LAYOUT)?,
-            action_size: num(keys::ACTION_SIZE)? as usize,
+            action_size: usize::try_from(action_size)
+                .map_err(|_| invalid(keys::ACTION_SIZE, &action_size.to_string(), "too large"))?,
             action_mapping: need(keys::ACTION_MAPPING)?,
-            control_period_s: num(keys::CONTROL_PERIOD)?,
+            control_period_s,
             joint_order: need(keys::JOINT_ORDER)?.split(',').map(str::to_string).collect(),
             joint_limits_rad: limits,
             robot_hash: need(keys::ROBOT_HASH)?,
             reference_clip: get(keys::REFERENCE_CLIP).unwrap_or_default(),
-            clip_duration_s: get(keys::CLIP_DURATION).and_then(|v| v.parse().ok()).unwrap_or(0.0),
-            start_pose_rad: list(keys::START_POSE)?,
+            clip_duration_s,
+            start_pose_rad,
         })
     }
 
@@ -489,7 +550,8 @@ impl Contract {
             ));
         } else {
             for (k, (p, r)) in self.joint_limits_rad.iter().zip(&robot.joint_limits_rad).enumerate() {
-                if (p[0] - r[0]).abs() > 1e-4 || (p[1] - r[1]).abs() > 1e-4 {
+                // Written so that NaN fails: a NaN limit is a difference.
+                if !((p[0] - r[0]).abs() <= 1e-4 && (p[1] - r[1]).abs() <= 1e-4) {
                     d.push(format!(
                         "joint {} limits: policy [{:.2}, {:.2}] deg vs robot [{:.2}, {:.2}] deg",
                         robot.joint_order[k],
@@ -508,7 +570,7 @@ impl Contract {
                 ));
             }
         }
-        if (self.control_period_s - robot.control_period_s).abs() > 1e-9 {
+        if !((self.control_period_s - robot.control_period_s).abs() <= 1e-9) {
             d.push(format!(
                 "control period: policy {} s ({:.1} Hz) vs run {} s ({:.1} Hz)",
                 self.control_period_s,
@@ -528,24 +590,62 @@ impl Contract {
                 "start pose: {} values, need {JOINT_COUNT}",
                 self.start_pose_rad.len()
             ));
+        } else {
+            d.extend(start_pose_problems(&self.start_pose_rad, robot));
         }
         d
     }
 }
 
-/// A contract could not be read from a policy's metadata.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+/// The start pose's problems against the robot's limits (`robot.joint_limits_rad`, in
+/// `robot.joint_order`), one line per joint: a value that is not finite, or outside its
+/// joint's limits by more than [`START_POSE_TOLERANCE_RAD`]. The one check of a start pose,
+/// so `marta policy check`, `run` and `eval` refuse a file with the same words, before
+/// torque is ever enabled.
+pub fn start_pose_problems(pose: &[f64], robot: &Contract) -> Vec<String> {
+    let mut d = Vec::new();
+    for (k, (&q, lim)) in pose.iter().zip(&robot.joint_limits_rad).enumerate() {
+        let name = robot.joint_order.get(k).map_or("?", String::as_str);
+        let tol = START_POSE_TOLERANCE_RAD;
+        if !q.is_finite() {
+            d.push(format!("start pose: joint {name} is {q} rad, not a finite angle"));
+        } else if !(q >= lim[0] - tol && q <= lim[1] + tol) {
+            d.push(format!(
+                "start pose: joint {name} at {q:.4} rad ({:.2} deg) is outside its limits [{:.2}, {:.2}] deg",
+                q.to_degrees(),
+                lim[0].to_degrees(),
+                lim[1].to_degrees()
+            ));
+        }
+    }
+    d
+}
+
+/// A contract could not be read from a policy's metadata, or a rate is not one the
+/// runtime runs at.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ContractError {
     /// A key is absent.
     #[error("metadata key {0} is missing")]
     Missing(String),
-    /// A key has a value that does not parse.
-    #[error("metadata key {key} has a malformed value {value:?}")]
-    Malformed {
+    /// A key has a value that is not what the key holds.
+    #[error("metadata key {key} = {value:?} is refused: {why}")]
+    Invalid {
         /// The key.
         key: String,
-        /// Its value.
+        /// Its value (the offending part of it for lists).
         value: String,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// A key appears more than once (which one would be meant?).
+    #[error("metadata key {0} appears more than once")]
+    Duplicate(String),
+    /// A control rate outside (0, [`MAX_RATE_HZ`]] (or NaN).
+    #[error("control rate {rate_hz} Hz is outside (0, {max}] Hz", max = MAX_RATE_HZ)]
+    Rate {
+        /// The rate, Hz.
+        rate_hz: f64,
     },
 }
 
@@ -663,5 +763,177 @@ mod tests {
             missing.unwrap_err(),
             ContractError::Missing(keys::JOINT_ORDER.to_string())
         );
+    }
+    /// The metadata of the robot's own contract with `key` set to `value` (`None`: removed).
+    fn parsed_with(key: &str, value: Option<&str>) -> Result<Contract, ContractError> {
+        let c = cfg();
+        let md = Contract::for_robot(&c, 0.01, "kick", 1.5, &c.neutral_pose()).to_metadata();
+        Contract::from_metadata(|k| {
+            if k == key {
+                value.map(str::to_string)
+            } else {
+                md.iter().find(|(a, _)| a == k).map(|(_, v)| v.clone())
+            }
+        })
+    }
+
+    fn refusal(key: &str, value: &str) -> String {
+        match parsed_with(key, Some(value)) {
+            Ok(c) => {
+                let robot = Contract::for_robot(&cfg(), 0.01, "kick", 1.5, &cfg().neutral_pose());
+                let d = c.differences(&robot);
+                assert!(!d.is_empty(), "{key} = {value:?} was accepted");
+                d.join("; ")
+            }
+            Err(e) => e.to_string(),
+        }
+    }
+
+    /// Regression (issue 14, defect 6): every one of these was read as something else
+    /// (1.9 as 1, "long" as 0, NaN limits as equal, a 0 s period as a policy).
+    #[test]
+    fn every_number_of_the_metadata_is_read_strictly() {
+        let cases = [
+            (
+                keys::VERSION,
+                "1.9",
+                "marta.contract_version = \"1.9\" is refused: not a whole number",
+            ),
+            (
+                keys::ACTION_SIZE,
+                "25.0",
+                "marta.action_size = \"25.0\" is refused: not a whole number",
+            ),
+            (
+                keys::CLIP_DURATION,
+                "long",
+                "marta.clip_duration_s = \"long\" is refused: not a number",
+            ),
+            (
+                keys::CLIP_DURATION,
+                "NaN",
+                "marta.clip_duration_s = \"NaN\" is refused: not a finite number",
+            ),
+            (
+                keys::CLIP_DURATION,
+                "-1",
+                "marta.clip_duration_s = \"-1\" is refused: a clip duration is >= 0 s",
+            ),
+            (
+                keys::CONTROL_PERIOD,
+                "NaN",
+                "marta.control_period_s = \"NaN\" is refused: not a finite number",
+            ),
+            (keys::CONTROL_PERIOD, "0", "the control period must be at least 0.001 s"),
+            (
+                keys::CONTROL_PERIOD,
+                "1e-9",
+                "the control period must be at least 0.001 s",
+            ),
+            (
+                keys::START_POSE,
+                "x",
+                "marta.start_pose_rad = \"x\" is refused: not a number",
+            ),
+        ];
+        for (key, value, want) in cases {
+            let msg = refusal(key, value);
+            assert!(msg.contains(want), "{key} = {value:?}: {msg}");
+        }
+        // A NaN joint limit is refused, wherever it sits.
+        let c = cfg();
+        let md = Contract::for_robot(&c, 0.01, "", 0.0, &c.neutral_pose()).to_metadata();
+        let limits = md.iter().find(|(k, _)| k == keys::JOINT_LIMITS).unwrap().1.clone();
+        let mut pairs: Vec<String> = limits.split(',').map(str::to_string).collect();
+        pairs[3] = format!("{}:NaN", pairs[3].split(':').next().unwrap());
+        let nan = pairs.join(",");
+        let msg = refusal(keys::JOINT_LIMITS, &nan);
+        assert!(msg.contains("is refused: not a finite number"), "{msg}");
+        // Absent clip duration: no clip.
+        assert_eq!(parsed_with(keys::CLIP_DURATION, None).unwrap().clip_duration_s, 0.0);
+    }
+
+    /// Regression (issue 14, defect 6): a NaN limit in the policy's contract compared as
+    /// "no difference" (`NaN > 1e-4` is false).
+    #[test]
+    fn a_nan_limit_is_a_difference() {
+        let c = cfg();
+        let robot = Contract::for_robot(&c, 0.01, "", 0.0, &c.neutral_pose());
+        let mut policy = robot.clone();
+        policy.joint_limits_rad[3][1] = f64::NAN;
+        let d = policy.differences(&robot);
+        assert!(
+            d.iter()
+                .any(|l| l.contains("joint LeftKneePitch limits: policy [-87.68, NaN]")),
+            "{d:?}"
+        );
+    }
+
+    /// Regression (issue 14, defect 1): the start pose was never checked.
+    #[test]
+    fn a_start_pose_outside_the_limits_or_not_finite_is_a_difference() {
+        let c = cfg();
+        let robot = Contract::for_robot(&c, 0.01, "", 0.0, &c.neutral_pose());
+        let knee = c.joint_index("LeftKneePitch").unwrap();
+        for (q, want) in [
+            (
+                10.0,
+                "start pose: joint LeftKneePitch at 10.0000 rad (572.96 deg) is outside its limits [-87.68, 69.20] deg",
+            ),
+            (
+                f64::INFINITY,
+                "start pose: joint LeftKneePitch is inf rad, not a finite angle",
+            ),
+            (
+                f64::NAN,
+                "start pose: joint LeftKneePitch is NaN rad, not a finite angle",
+            ),
+        ] {
+            let mut policy = robot.clone();
+            policy.start_pose_rad[knee] = q;
+            let d = policy.differences(&robot);
+            assert_eq!(d, vec![want.to_string()]);
+        }
+        // On the limit, and a metadata rounding past it, is fine.
+        let mut policy = robot.clone();
+        policy.start_pose_rad[knee] = c.joints[knee].max_rad + 5e-7;
+        assert!(policy.differences(&robot).is_empty());
+        // "inf" and "NaN" parse as numbers; the check above refuses them.
+        let md = policy.to_metadata();
+        let mut values: Vec<String> = md
+            .iter()
+            .find(|(k, _)| k == keys::START_POSE)
+            .unwrap()
+            .1
+            .split(',')
+            .map(str::to_string)
+            .collect();
+        values[knee] = "inf".into();
+        let pose = values.join(",");
+        let back = parsed_with(keys::START_POSE, Some(&pose)).unwrap();
+        assert!(back
+            .differences(&robot)
+            .iter()
+            .any(|l| l.contains("is inf rad, not a finite angle")));
+    }
+
+    /// Regression (issue 14, defect 6): `policy check --rate nan` said "ok at NaN Hz".
+    #[test]
+    fn the_rate_check_refuses_nan_zero_and_absurd_rates() {
+        for r in [f64::NAN, 0.0, -50.0, 1e9, f64::INFINITY] {
+            let e = check_rate_hz(r).unwrap_err();
+            assert!(e.to_string().contains("Hz is outside (0, 1000] Hz"), "{e}");
+        }
+        for r in [1.0, 25.0, 100.0, 1000.0] {
+            check_rate_hz(r).unwrap();
+        }
+    }
+
+    /// A NaN or zero quaternion never reads as upright.
+    #[test]
+    fn gravity_of_a_non_finite_orientation_is_nan() {
+        for q in [[f32::NAN, 0.0, 0.0, 0.0], [0.0; 4], [f32::INFINITY, 0.0, 0.0, 0.0]] {
+            assert!(gravity_in_sensor(&q).iter().all(|v| v.is_nan()), "{q:?}");
+        }
     }
 }
