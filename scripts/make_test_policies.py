@@ -106,6 +106,62 @@ def main():
     (args.out / "corrupt.onnx").write_bytes(data[:300])
     print(args.out / "corrupt.onnx")
 
+    # ---- issue 14: files each command must refuse, or a NaN the runtime must catch ----
+    knee = md["marta.joint_order"].split(",").index("LeftKneePitch")
+
+    def with_start(value):
+        pose = md["marta.start_pose_rad"].split(",")
+        pose[knee] = value
+        return {**md, "marta.start_pose_rad": ",".join(pose)}
+
+    # start_*: hold, with LeftKneePitch's start pose out of its limits, +inf, NaN.
+    for name, value in [("start_knee_10rad", "10.000000"), ("start_inf", "inf"), ("start_nan", "NaN")]:
+        save(actor(name, hold, ["Relu"], n_obs, with_start(value)), f"{name}.onnx")
+
+    # dup_key: hold, with a second, different marta.start_pose_rad.
+    m = actor("dup_key", hold, ["Relu"], n_obs, md)
+    m.metadata_props.append(onnx.StringStringEntryProto(key="marta.start_pose_rad", value=with_start("0.5")["marta.start_pose_rad"]))
+    save(m, "dup_key.onnx")
+
+    # dangling_output: the graph output "action" is produced by no node (tract-onnx panicked).
+    m = actor("dangling_output", hold, ["Relu"], n_obs, md)
+    m.graph.node[-1].output[0] = "not_the_action"
+    save(m, "dangling_output.onnx")
+
+    # int64_input: the observation input declared int64 (tract ran it as f32 anyway).
+    m = actor("int64_input", hold, ["Relu"], n_obs, md)
+    m.graph.input[0].type.tensor_type.elem_type = TensorProto.INT64
+    save(m, "int64_input.onnx")
+
+    # nan_on_robot(_tract): hold plus (d / d - 1) on every joint, d = ball_offset.x - 0.30:
+    # 0 for the random observations of the load-time checks, NaN (0 / 0) on the robot,
+    # whose ball offset input is the task's 0.30 m. The _tract one has a LeakyRelu, so it
+    # runs on tract, whose Tanh kernel turns NaN into -1. nan_always(_tract): the same with
+    # d = ball_offset.x - ball_offset.x, NaN for every observation, from finite weights.
+    ball = [f["name"] for f in c["obs_layout"]].index("ball_offset")
+    ball_at = sum(f["size"] for f in c["obs_layout"][:ball])
+    for name, act in [("nan_on_robot", "Relu"), ("nan_on_robot_tract", "LeakyRelu"),
+                      ("nan_always", "Relu"), ("nan_always_tract", "LeakyRelu")]:
+        m = actor(name, hold, [act], n_obs, md, final=None)
+        g = m.graph
+        last = g.node[-1]  # Identity(h1) -> action
+        g.node.remove(last)
+        g.initializer.extend([
+            numpy_helper.from_array(np.array([ball_at], dtype=np.int64), "ball_idx"),
+            numpy_helper.from_array(np.array(0.30, dtype=np.float32), "ball_x"),
+            numpy_helper.from_array(np.array(1.0, dtype=np.float32), "one"),
+        ])
+        g.node.extend([
+            helper.make_node("Gather", ["obs", "ball_idx"], ["bx"], axis=1),
+            helper.make_node("Sub", ["bx", "bx" if name.startswith("nan_always") else "ball_x"], ["d"]),
+            helper.make_node("Div", ["d", "d"], ["dd"]),
+            helper.make_node("Sub", ["dd", "one"], ["zero_or_nan"]),
+            helper.make_node("Add", [last.input[0], "zero_or_nan"], ["pre"]),
+            helper.make_node("Tanh", ["pre"], ["action"]),
+        ])
+        onnx.checker.check_model(m)
+        save(m, f"{name}.onnx")
+
 
 if __name__ == "__main__":
     main()

@@ -154,3 +154,140 @@ fn the_shipped_residual_kicks_run_allocation_free_and_agree_with_tract() {
         }
     }
 }
+
+/// Load a file as `marta policy check`, `run` and `eval` do: the robot's contract for
+/// the file's own rate, clip and start pose.
+fn load_as_the_cli_does(name: &str) -> Result<Policy, PolicyError> {
+    let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+    let path = file(name);
+    let bytes = std::fs::read(&path).unwrap();
+    let contract = marta_runtime::policy::read_contract(&path, &bytes)?;
+    let expected = Contract::for_policy_file(&cfg, contract.control_period_s, &contract);
+    Policy::from_bytes(&path, &bytes, &expected)
+}
+
+fn refused(name: &str) -> String {
+    match load_as_the_cli_does(name) {
+        Ok(_) => panic!("{name} was accepted"),
+        Err(e) => {
+            let msg = e.to_string();
+            assert!(!msg.contains('\n'), "one line: {msg}");
+            assert!(msg.contains(name), "names the file: {msg}");
+            msg
+        }
+    }
+}
+
+/// Regression (issue 14, defect 1): out-of-limit, +inf and NaN start poses were accepted,
+/// ramped to and written.
+#[test]
+fn a_start_pose_out_of_the_limits_or_not_finite_is_refused() {
+    for (name, want) in [
+        (
+            "start_knee_10rad.onnx",
+            "start pose: joint LeftKneePitch at 10.0000 rad (572.96 deg) is outside its limits [-87.68, 69.20] deg",
+        ),
+        (
+            "start_inf.onnx",
+            "start pose: joint LeftKneePitch is inf rad, not a finite angle",
+        ),
+        (
+            "start_nan.onnx",
+            "start pose: joint LeftKneePitch is NaN rad, not a finite angle",
+        ),
+    ] {
+        let msg = refused(name);
+        assert!(msg.contains(want), "{name}: {msg}");
+    }
+}
+
+/// Regression (issue 14, defect 6): a duplicated metadata key silently took the first.
+#[test]
+fn a_duplicated_metadata_key_is_refused() {
+    let msg = refused("dup_key.onnx");
+    assert!(
+        msg.contains("metadata key marta.start_pose_rad appears more than once"),
+        "{msg}"
+    );
+}
+
+/// Regression (issue 14, defect 4): tract-onnx panicked on a graph whose output no node
+/// produces (`policy check`, `run` and `eval` crashed).
+#[test]
+fn a_graph_output_no_node_produces_is_an_error_not_a_panic() {
+    let msg = refused("dangling_output.onnx");
+    assert!(msg.contains("graph output \"action\" is produced by no node"), "{msg}");
+}
+
+/// Regression (issue 14, defect 6): an int64 observation input was ignored (run as f32).
+#[test]
+fn an_int64_input_is_refused() {
+    let msg = refused("int64_input.onnx");
+    assert!(
+        msg.contains("input \"obs\" is int64, the contract's observation and action are float32"),
+        "{msg}"
+    );
+}
+
+/// Regression (issue 14, defect 3): a NaN weight made a policy whose every output is NaN,
+/// which loaded with a parity "difference" of 0.
+#[test]
+fn a_nan_weight_is_refused() {
+    let msg = refused("nan.onnx");
+    assert!(msg.contains("initialiser \"b1\" holds NaN at index 0"), "{msg}");
+}
+
+/// Regression (issue 14, defect 3): a policy that computes NaN from finite weights (0 / 0)
+/// passed the load-time parity check with a difference of 0, on either backend.
+#[test]
+fn a_policy_whose_output_is_nan_for_finite_observations_is_refused() {
+    let msg = refused("nan_always.onnx");
+    assert!(
+        msg.contains("outputs NaN on joint LeftLegYaw (native) for a finite observation"),
+        "{msg}"
+    );
+    let msg = refused("nan_always_tract.onnx");
+    assert!(
+        msg.contains("outputs NaN on joint LeftLegYaw (tract) for a finite observation"),
+        "{msg}"
+    );
+}
+
+/// Regression (issue 14, defect 3): on tract, a NaN inside the graph came out as -1 on
+/// every joint (its Tanh kernel clamps NaN to its lower bound); onnxruntime gives NaN. A
+/// NaN must reach the guard as NaN, on both backends.
+#[test]
+fn a_nan_inside_the_graph_reaches_the_guard_as_nan_on_both_backends() {
+    let mut obs = [0.0f32; OBS_SIZE];
+    let ball = marta_runtime::contract::obs_offset("ball_offset").unwrap();
+    obs[ball..ball + 3].copy_from_slice(&marta_runtime::contract::TASK_BALL_OFFSET_M);
+    for (name, backend) in [("nan_on_robot.onnx", "native"), ("nan_on_robot_tract.onnx", "tract")] {
+        let mut p = load_as_the_cli_does(name).unwrap();
+        assert_eq!(p.backend(), backend, "{name}");
+        let mut a = [0.0; ACTION_SIZE];
+        p.infer(&obs, &mut a).unwrap();
+        assert!(a.iter().all(|v| v.is_nan()), "{name} on {backend}: {a:?}");
+        p.infer_tract(&obs, &mut a).unwrap();
+        assert!(a.iter().all(|v| v.is_nan()), "{name} on tract: {a:?}");
+        // Elsewhere it is the hold policy, finite.
+        obs[ball] = 0.25;
+        p.infer(&obs, &mut a).unwrap();
+        assert!(a.iter().all(|v| v.is_finite()), "{name}: {a:?}");
+        obs[ball] = TASK_X;
+    }
+}
+
+const TASK_X: f32 = marta_runtime::contract::TASK_BALL_OFFSET_M[0];
+
+/// A NaN observation (a dead sensor upstream) is not hidden by the hidden layer's Relu.
+#[test]
+fn a_nan_observation_gives_a_nan_action() {
+    let mut p = Policy::load(file("mlp_2x512.onnx"), &expected(100.0)).unwrap();
+    let mut obs = [0.1f32; OBS_SIZE];
+    obs[7] = f32::NAN;
+    let mut a = [0.0; ACTION_SIZE];
+    p.infer(&obs, &mut a).unwrap();
+    assert!(a.iter().all(|v| v.is_nan()), "native: {a:?}");
+    p.infer_tract(&obs, &mut a).unwrap();
+    assert!(a.iter().all(|v| v.is_nan()), "tract: {a:?}");
+}

@@ -14,6 +14,9 @@
 //! Anything else (an unknown op, a value with more than one non-unit axis where the op
 //! would need it, a broadcast that is not of a scalar) makes [`NativeGraph::compile`]
 //! return `None`, and the policy runs on tract.
+//!
+//! NaN propagates through every op as in onnxruntime (`Relu(NaN)`, `Clip(NaN)`,
+//! `Tanh(NaN)` are NaN): nothing upstream of the guard turns a NaN into a number.
 
 use std::collections::HashMap;
 
@@ -698,7 +701,12 @@ impl NativeGraph {
                 Op::Unary { x, n, f, .. } => {
                     let (x, y) = (&src[*x..*x + *n], &mut dst[..*n]);
                     match f {
-                        Unary::Relu => y.iter_mut().zip(x).for_each(|(o, v)| *o = v.max(0.0)),
+                        // `f32::max` returns the number when one side is NaN: Relu(NaN) would
+                        // be 0 and hide the NaN from the guard. onnxruntime gives NaN.
+                        Unary::Relu => y
+                            .iter_mut()
+                            .zip(x)
+                            .for_each(|(o, v)| *o = if v.is_nan() { *v } else { v.max(0.0) }),
                         Unary::Tanh => y.iter_mut().zip(x).for_each(|(o, v)| *o = v.tanh()),
                         Unary::Sigmoid => y.iter_mut().zip(x).for_each(|(o, v)| *o = 1.0 / (1.0 + (-v).exp())),
                     }
@@ -918,5 +926,35 @@ mod tests {
         assert_eq!(axis(1, 2), Some(1));
         assert_eq!(axis(2, 2), None);
         assert_eq!(axis(-3, 2), None);
+    }
+
+    /// Regression (issue 14, defect 2): `Relu` was `max(v, 0)`, which turns NaN into 0, so
+    /// a NaN observation reached the guard as a number.
+    #[test]
+    fn nan_propagates_through_every_op_as_in_onnxruntime() {
+        let graph = |op: &str| pb::GraphProto {
+            input: vec![value("obs")],
+            output: vec![value("y")],
+            initializer: vec![int_tensor(
+                "idx",
+                &[ACTION_SIZE as i64],
+                &(0..ACTION_SIZE as i64).collect::<Vec<_>>(),
+            )],
+            node: vec![
+                node_with("Gather", &["obs", "idx"], "g", "axis", 1),
+                node(op, &["g"], "y"),
+            ],
+            ..Default::default()
+        };
+        for op in ["Relu", "Tanh", "Sigmoid"] {
+            let mut g = NativeGraph::compile(&graph(op)).expect(op);
+            let mut x = [0.5f32; OBS_SIZE];
+            x[3] = f32::NAN;
+            x[4] = -1.0;
+            let mut y = [0.0; ACTION_SIZE];
+            g.run(&x, &mut y);
+            assert!(y[3].is_nan(), "{op}(NaN) = {}", y[3]);
+            assert!(y[4].is_finite() && y[0].is_finite(), "{op}");
+        }
     }
 }
