@@ -1,10 +1,14 @@
 //! The control loop: one file, top to bottom.
 //!
 //! ```text
-//! start:   read present pose -> torque on -> min-jerk ramp to the policy's start pose
+//! start:   read present pose (every joint valid, else no torque) -> torque on
+//! ramp:    min-jerk to the policy's start pose, every target through the guard
 //! cycle k: sleep until t0 + k T (absolute) -> read -> observe -> infer -> guard -> write -> record
 //! stop:    (duration, signal or fault) -> hold the last safe targets -> torque off -> log flushed
 //! ```
+//!
+//! Every target written passes [`Guard::guard`]: the ramp's are clamped to the limits and
+//! rate limited like the policy's, and the hold repeats the last targets that passed.
 //!
 //! Everything the cycle needs is allocated before the first cycle: the cycle itself
 //! allocates nothing (frames, observation, action, histograms and the recorder's ring
@@ -34,7 +38,8 @@ pub struct LoopConfig {
     pub period_ns: u64,
     /// Length of the policy phase (after the ramp), ns; 0 runs until stopped.
     pub duration_ns: u64,
-    /// Min-jerk ramp from the present pose to the start pose, s.
+    /// Min-jerk ramp from the present pose to the start pose, s; stretched when the guard's
+    /// rate limit needs longer (see [`ramp_cycles`]).
     pub ramp_s: f64,
     /// Hold after a stop or fault before torque goes off, s.
     pub hold_s: f64,
@@ -305,39 +310,24 @@ impl<'a> ControlLoop<'a> {
         robot.read(&mut self.frame).map_err(LoopError::Robot)?;
         self.robot_t0 = robot.now_ns();
         self.wall_t0 = Instant::now();
+        // Nothing to ramp from without a valid pose: torque stays off.
+        if let Some(fault) = self.guard.check_start(&self.frame) {
+            self.report.faults.push(fault.describe(self.cfg));
+            self.report.ended_by = "fault";
+            return Ok(());
+        }
         if !self.lc.dry_run {
             robot.enable(true).map_err(LoopError::Robot)?;
             self.report.torque_enabled = true;
         }
 
-        // Ramp from the measured pose to the start pose (min-jerk).
-        let q0 = self.frame.joints.position_rad;
-        let start = &self.policy.contract().start_pose_rad;
-        let q1: [f32; JOINT_COUNT] = std::array::from_fn(|j| start.get(j).copied().unwrap_or(0.0) as f32);
-        let ramp_cycles = (self.lc.ramp_s * 1e9 / period as f64).round() as u64;
-        self.guard.set_last_safe(&q0);
-        for r in 1..=ramp_cycles {
-            if stop.load(Ordering::Relaxed) {
-                self.report.ended_by = "signal";
-                return Ok(());
-            }
-            self.wait_next(robot)?;
-            robot.read(&mut self.frame).map_err(LoopError::Robot)?;
-            let s = min_jerk(r as f64 / ramp_cycles as f64) as f32;
-            for j in 0..JOINT_COUNT {
-                self.proposed[j] = q0[j] + (q1[j] - q0[j]) * s;
-            }
-            self.guard.set_last_safe(&self.proposed);
-            let mut f = flags::RAMP;
-            if let Some(fault) = self.guard.check(&self.frame, &mut f) {
-                self.report.faults.push(fault.describe(self.cfg));
-                self.report.ended_by = "fault";
-                return Ok(());
-            }
-            self.write_targets(robot)?;
-            self.report.ramp_cycles += 1;
-            self.log(f | self.dry_flag(), [0; 6], 0.0, 0);
+        if !self.ramp(robot, stop)? {
+            return Ok(());
         }
+        let start = &self.policy.contract().start_pose_rad;
+        let q1 = self
+            .guard
+            .clamp_to_limits(&std::array::from_fn(|j| start.get(j).copied().unwrap_or(0.0) as f32));
         self.map.to_action(&q1, &mut self.prev_action);
 
         // The policy.
@@ -413,6 +403,57 @@ impl<'a> ControlLoop<'a> {
         Ok(())
     }
 
+    /// Ramp from the measured pose to the policy's start pose (clamped to the limits): a
+    /// min-jerk profile over [`ramp_cycles`] cycles, then the start pose itself until the
+    /// guard's targets are on it. Every target passes [`Guard::guard`] (clamp, rate limit,
+    /// faults). Returns `false` when the run must end (signal or fault).
+    #[allow(clippy::needless_range_loop)] // j indexes three parallel per-joint arrays
+    fn ramp<R: Robot>(&mut self, robot: &mut R, stop: &AtomicBool) -> Result<bool, LoopError<R::Error>> {
+        let start = &self.policy.contract().start_pose_rad;
+        let q1 = self
+            .guard
+            .clamp_to_limits(&std::array::from_fn(|j| start.get(j).copied().unwrap_or(0.0) as f32));
+        self.guard.set_last_safe(&self.frame.joints.position_rad);
+        let q0 = *self.guard.last_safe();
+        let step = self.guard.config().max_step_rad;
+        let requested = (self.lc.ramp_s * 1e9 / self.lc.period_ns as f64).round() as u64;
+        let n = ramp_cycles(&q0, &q1, &step, requested);
+        // After the profile: cycles the guard may still need to land on the start pose
+        // (float rounding of the profile), bounded.
+        let settle = ramp_cycles(&q0, &q1, &step, 0) + 2;
+        let mut r = 0u64;
+        while !(r >= n && *self.guard.last_safe() == q1) && r < n.saturating_add(settle) {
+            if stop.load(Ordering::Relaxed) {
+                self.report.ended_by = "signal";
+                return Ok(false);
+            }
+            r += 1;
+            self.wait_next(robot)?;
+            robot.read(&mut self.frame).map_err(LoopError::Robot)?;
+            if r >= n {
+                self.proposed = q1;
+            } else {
+                let s = min_jerk(r as f64 / n as f64) as f32;
+                for j in 0..JOINT_COUNT {
+                    self.proposed[j] = q0[j] + (q1[j] - q0[j]) * s;
+                }
+            }
+            let out = self.guard.guard(&self.proposed, &self.frame);
+            self.proposed = out.targets;
+            self.write_targets(robot)?;
+            self.report.ramp_cycles += 1;
+            let f = out.flags | flags::RAMP | self.dry_flag();
+            self.count(f);
+            self.log(f, [0; 6], 0.0, 0);
+            if let Some(fault) = out.fault {
+                self.report.faults.push(fault.describe(self.cfg));
+                self.report.ended_by = "fault";
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+
     /// Hold the last safe targets for `hold_s` (faults are not re-checked: this is the
     /// safe behaviour itself).
     fn hold<R: Robot>(&mut self, robot: &mut R) -> Result<(), LoopError<R::Error>> {
@@ -437,7 +478,8 @@ impl<'a> ControlLoop<'a> {
     }
 
     fn write_targets<R: Robot>(&mut self, robot: &mut R) -> Result<(), LoopError<R::Error>> {
-        if self.lc.dry_run {
+        // Nothing is written with torque off (a dry run, or a start refused).
+        if self.lc.dry_run || !self.report.torque_enabled {
             return Ok(());
         }
         robot
@@ -481,7 +523,7 @@ impl<'a> ControlLoop<'a> {
     }
 
     fn phase(&self, k_policy: u64) -> f32 {
-        if self.lc.clip_duration_s <= 0.0 {
+        if !(self.lc.clip_duration_s > 0.0) {
             return 0.0;
         }
         let t = k_policy as f64 * self.lc.period_ns as f64 * 1e-9;
@@ -550,9 +592,214 @@ impl<'a> ControlLoop<'a> {
     }
 }
 
+/// Cycles of a min-jerk ramp from `q0` to `q1` (rad) whose every step is within the
+/// guard's per-cycle limit `max_step` (rad): the `requested` cycles, or more when they are
+/// too few. A min-jerk profile's steepest step is 15/8 of its mean step (its derivative
+/// `30 s^2 (1 - s)^2` peaks at 1.875 at `s = 1/2`), so `n >= 1.875 |dq| / max_step` per
+/// joint. A joint whose limit is 0 (frozen) does not count.
+#[allow(clippy::needless_range_loop)] // j indexes three parallel per-joint arrays
+pub fn ramp_cycles(
+    q0: &[f32; JOINT_COUNT],
+    q1: &[f32; JOINT_COUNT],
+    max_step: &[f32; JOINT_COUNT],
+    requested: u64,
+) -> u64 {
+    let mut n = requested;
+    for j in 0..JOINT_COUNT {
+        let d = f64::from((q1[j] - q0[j]).abs());
+        let step = f64::from(max_step[j]);
+        if step > 0.0 && d.is_finite() {
+            n = n.max((1.875 * d / step).ceil() as u64);
+        }
+    }
+    n
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::boundary::{DeviceStatus, FaultKind, RobotError};
+    use crate::safety::SafetyConfig;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("the test robot never fails")]
+    struct Never;
+
+    impl RobotError for Never {
+        fn kind(&self) -> FaultKind {
+            FaultKind::Io
+        }
+    }
+
+    /// A robot whose servos track every target exactly and that records every write:
+    /// the test double the ramp's step bound is checked on.
+    struct Tape {
+        t_ns: u64,
+        pose: [f32; JOINT_COUNT],
+        writes: Vec<[f32; JOINT_COUNT]>,
+        enables: Vec<bool>,
+        /// Joint readings stale from the start (a servo that never answers).
+        dead_joint: Option<usize>,
+    }
+
+    impl Robot for Tape {
+        type Error = Never;
+        fn read(&mut self, f: &mut SensorFrame) -> Result<(), Never> {
+            f.timestamp_ns = self.t_ns;
+            f.joints.position_rad = self.pose;
+            f.joints.velocity_rad_s = [0.0; JOINT_COUNT];
+            f.joints.status = [DeviceStatus::default(); JOINT_COUNT];
+            if let Some(j) = self.dead_joint {
+                f.joints.status[j].stale = true;
+            }
+            f.imu.specific_force_m_s2 = [0.0, 0.0, 9.81];
+            f.imu.orientation_wxyz = [1.0, 0.0, 0.0, 0.0];
+            f.imu.status = DeviceStatus::default();
+            for foot in &mut f.feet {
+                foot.force_n = [5.0; marta_config::FOOT_SENSOR_COUNT];
+                foot.status = DeviceStatus::default();
+            }
+            Ok(())
+        }
+        fn write(&mut self, t: &JointTargets) -> Result<(), Never> {
+            self.writes.push(t.position_rad);
+            self.pose = t.position_rad;
+            Ok(())
+        }
+        fn enable(&mut self, on: bool) -> Result<(), Never> {
+            self.enables.push(on);
+            Ok(())
+        }
+        fn now_ns(&self) -> u64 {
+            self.t_ns
+        }
+        fn sleep_until_ns(&mut self, d: u64) -> Result<(), Never> {
+            self.t_ns = self.t_ns.max(d);
+            Ok(())
+        }
+    }
+
+    fn hold_policy() -> (RobotConfig, Policy) {
+        let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/policies/hold.onnx");
+        let bytes = std::fs::read(&path).unwrap();
+        let file = crate::policy::read_contract(&path, &bytes).unwrap();
+        let expected = crate::contract::Contract::for_policy_file(&cfg, 0.01, &file);
+        let policy = Policy::from_bytes(&path, &bytes, &expected).unwrap();
+        (cfg, policy)
+    }
+
+    fn run_on(tape: &mut Tape, cfg: &RobotConfig, policy: &mut Policy, ramp_s: f64) -> LoopReport {
+        let guard = Guard::new(cfg, SafetyConfig::new(cfg, 0.01), &tape.pose);
+        let lc = LoopConfig {
+            period_ns: 10_000_000,
+            duration_ns: 50_000_000,
+            ramp_s,
+            hold_s: 0.05,
+            dry_run: false,
+            clip_duration_s: 0.0,
+            wall_clock: false,
+        };
+        let builder = ObservationBuilder::new(cfg, crate::contract::TASK_BALL_OFFSET_M);
+        ControlLoop::new(cfg, policy, builder, guard, None, lc)
+            .run(tape, &AtomicBool::new(false))
+            .unwrap()
+    }
+
+    /// Regression (issue 14, defect 1): the ramp set its targets straight, around the
+    /// guard, so `--ramp 0.01` made a 1 rad step in one 10 ms cycle (the guard's limit is
+    /// 0.082 rad). From the farthest pose in the limits (every joint at the limit away
+    /// from its start angle), at any ramp length, no written target may move more than the
+    /// guard's step from the one before (nor from the measured pose), nor leave the limits,
+    /// and the ramp must end on the start pose.
+    #[test]
+    fn every_ramp_target_passes_the_guard_at_any_ramp_length() {
+        let (cfg, mut policy) = hold_policy();
+        let step = SafetyConfig::new(&cfg, 0.01).max_step_rad;
+        let start: [f32; JOINT_COUNT] = std::array::from_fn(|j| policy.contract().start_pose_rad[j] as f32);
+        let far: [f32; JOINT_COUNT] = std::array::from_fn(|j| {
+            let jc = &cfg.joints[j];
+            let (lo, hi) = (jc.min_rad as f32, jc.max_rad as f32);
+            if start[j] - lo > hi - start[j] {
+                lo
+            } else {
+                hi
+            }
+        });
+        for ramp_s in [0.0, 0.01, 0.1, 0.5, 3.0, f64::NAN] {
+            let mut tape = Tape {
+                t_ns: 0,
+                pose: far,
+                writes: Vec::new(),
+                enables: Vec::new(),
+                dead_joint: None,
+            };
+            let report = run_on(&mut tape, &cfg, &mut policy, ramp_s);
+            assert_eq!(report.ended_by, "duration", "ramp {ramp_s}: {:?}", report.faults);
+            assert!(report.faults.is_empty(), "{:?}", report.faults);
+            let mut prev = far;
+            for (k, w) in tape.writes.iter().enumerate() {
+                for (j, jc) in cfg.joints.iter().enumerate() {
+                    let d = (w[j] - prev[j]).abs();
+                    assert!(
+                        d <= step[j] * (1.0 + 1e-6),
+                        "ramp {ramp_s} s, write {k}: {} moved {d} rad (limit {})",
+                        jc.name,
+                        step[j]
+                    );
+                    assert!(w[j] >= jc.min_rad as f32 && w[j] <= jc.max_rad as f32, "{}", jc.name);
+                }
+                prev = *w;
+            }
+            let last_ramp = tape.writes[report.ramp_cycles as usize - 1];
+            assert_eq!(last_ramp, start, "ramp {ramp_s}: the ramp ends on the start pose");
+            // Not stretched when long enough: 3 s at 100 Hz is 300 cycles.
+            if ramp_s == 3.0 {
+                assert_eq!(report.ramp_cycles, 300);
+            }
+        }
+    }
+
+    /// Without a valid measured pose there is nothing to ramp from: torque stays off and
+    /// nothing is written.
+    #[test]
+    fn a_joint_without_a_reading_at_start_keeps_torque_off() {
+        let (cfg, mut policy) = hold_policy();
+        let mut tape = Tape {
+            t_ns: 0,
+            pose: cfg.neutral_pose().map(|v| v as f32),
+            writes: Vec::new(),
+            enables: Vec::new(),
+            dead_joint: Some(3),
+        };
+        let report = run_on(&mut tape, &cfg, &mut policy, 0.5);
+        assert_eq!(report.ended_by, "fault");
+        assert!(
+            report.faults[0].starts_with("start: joint LeftKneePitch"),
+            "{:?}",
+            report.faults
+        );
+        assert!(tape.writes.is_empty());
+        assert_eq!(tape.enables, vec![false], "only the final torque off");
+        assert!(!report.torque_enabled);
+    }
+
+    #[test]
+    fn ramp_cycles_stretch_to_the_rate_limit() {
+        let q0 = [0.0; JOINT_COUNT];
+        let mut q1 = [0.0; JOINT_COUNT];
+        q1[5] = 1.0;
+        let step = [0.1; JOINT_COUNT];
+        // 1.875 * 1.0 / 0.1 = 18.75 -> 19 cycles, unless more were asked for.
+        assert_eq!(ramp_cycles(&q0, &q1, &step, 1), 19);
+        assert_eq!(ramp_cycles(&q0, &q1, &step, 100), 100);
+        assert_eq!(ramp_cycles(&q0, &q0, &step, 0), 0);
+        // The profile's steepest step at 19 cycles is within the limit.
+        let worst = (1..=19)
+            .map(|r| min_jerk(r as f64 / 19.0) - min_jerk((r - 1) as f64 / 19.0))
+            .fold(0.0, f64::max);
+        assert!(worst <= 0.1, "{worst}");
+    }
 
     #[test]
     fn histogram_percentiles() {

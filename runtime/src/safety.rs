@@ -3,16 +3,25 @@
 //! returns the targets to write, flags, and a fault when the loop must stop.
 //!
 //! Per cycle, in this order:
-//! 1. NaN/Inf anywhere in the proposal: hold the last safe targets (flag `NONFINITE`).
+//! 1. NaN/Inf anywhere in the proposal: hold the last safe targets (flag `NONFINITE`);
+//!    more than `max_nonfinite_cycles` such cycles in a row is a fault (default: the first).
 //! 2. Clamp to the joint limits (flag `CLAMPED`).
 //! 3. Rate limit: no target moves more than `max_step_rad` from the last safe one
 //!    (flag `RATE_LIMITED`); the default is the servo's no-load speed x the period.
 //! 4. Faults, checked on the frame: a fall (torso tilt from the IMU beyond
-//!    `fall_tilt_rad`), a joint stale for more than `max_stale_cycles` cycles in a row
-//!    (comm errors), a servo reporting hardware-error bits (overload, overheating, ...).
+//!    `fall_tilt_rad`), a joint stale or non-finite for more than `max_stale_cycles` cycles
+//!    in a row (comm errors), a servo reporting hardware-error bits (overload,
+//!    overheating, ...), the IMU stale or non-finite for more than `imu_stale_ms` (flag
+//!    `IMU_STALE`; no fall check is possible meanwhile), a foot board stale or non-finite
+//!    for more than `foot_stale_ms` (flag `FOOT_STALE`).
 //!
-//! A fault makes the loop hold the last safe targets for a moment, then turn torque
-//! off (DESIGN §7).
+//! Sensor liveness is a safety input: a dead sensor is a fault after its stated time,
+//! never a skipped check. Every comparison that guards a decision is written so that NaN
+//! fails it (`!(tilt <= limit)`), in the sensor values and in the settings alike.
+//!
+//! Every target the loop writes passes [`Guard::guard`], the ramp's included. A fault
+//! makes the loop hold the last safe targets for a moment, then turn torque off
+//! (DESIGN §7).
 
 use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
@@ -40,6 +49,28 @@ pub mod flags {
     pub const HOLD: u32 = 1 << 7;
     /// Dry run (torque never enabled, nothing written).
     pub const DRY_RUN: u32 = 1 << 8;
+    /// The IMU was stale or not finite this cycle (no fall check was possible).
+    pub const IMU_STALE: u32 = 1 << 9;
+    /// A foot board was stale or not finite this cycle.
+    pub const FOOT_STALE: u32 = 1 << 10;
+}
+
+/// What is wrong with a sensor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SensorProblem {
+    /// Not refreshed (silent, unplugged, corrupt frames).
+    Stale,
+    /// A value is NaN or infinite (or the orientation is not a rotation).
+    NonFinite,
+}
+
+impl SensorProblem {
+    fn words(self) -> &'static str {
+        match self {
+            SensorProblem::Stale => "stale",
+            SensorProblem::NonFinite => "not finite",
+        }
+    }
 }
 
 /// Why the loop must stop.
@@ -64,6 +95,34 @@ pub enum Fault {
         /// The bits.
         bits: u8,
     },
+    /// The IMU was stale or not finite for longer than `imu_stale_ms`.
+    Imu {
+        /// What is wrong.
+        problem: SensorProblem,
+        /// For how long, ms.
+        ms: f64,
+    },
+    /// A foot board was stale or not finite for longer than `foot_stale_ms`.
+    Foot {
+        /// 0: left, 1: right.
+        side: usize,
+        /// What is wrong.
+        problem: SensorProblem,
+        /// For how long, ms.
+        ms: f64,
+    },
+    /// The proposal (the policy's action) was NaN/Inf for more than
+    /// `max_nonfinite_cycles` cycles in a row.
+    NonFinite {
+        /// Consecutive non-finite cycles.
+        cycles: u32,
+    },
+    /// Before torque on: a joint has no valid measured position to start from (stale or
+    /// non-finite), so there is nothing to ramp from.
+    NoPose {
+        /// Joint index.
+        joint: usize,
+    },
 }
 
 impl Fault {
@@ -85,6 +144,26 @@ impl Fault {
                     j.name, cfg.buses[j.bus].name, j.id
                 )
             }
+            Fault::Imu { problem, ms } => format!(
+                "imu: {} for {ms:.0} ms (port {}): no fall detection without it",
+                problem.words(),
+                cfg.imu.port
+            ),
+            Fault::Foot { side, problem, ms } => format!(
+                "foot board: {} foot {} for {ms:.0} ms",
+                ["left", "right"][side.min(1)],
+                problem.words()
+            ),
+            Fault::NonFinite { cycles } => {
+                format!("policy: the action was NaN/Inf for {cycles} cycles in a row (held)")
+            }
+            Fault::NoPose { joint } => {
+                let j = &cfg.joints[joint];
+                format!(
+                    "start: joint {} (bus {}, servo ID {}) has no valid measured position; torque stays off",
+                    j.name, cfg.buses[j.bus].name, j.id
+                )
+            }
         }
     }
 }
@@ -100,17 +179,36 @@ pub struct SafetyConfig {
     pub max_stale_cycles: u32,
     /// Hardware-error bits that are a fault (others are recorded only).
     pub hw_error_mask: u8,
+    /// How long the IMU may be stale or non-finite before it is a fault, ms. Meanwhile
+    /// there is no fall detection, so this is short.
+    pub imu_stale_ms: f64,
+    /// How long a foot board may be stale or non-finite before it is a fault, ms.
+    pub foot_stale_ms: f64,
+    /// Consecutive cycles a NaN/Inf proposal is held before it is a fault; 0: the first
+    /// one is a fault (a policy that answers NaN is broken; its targets are held).
+    pub max_nonfinite_cycles: u32,
+    /// The control period, s: a sensor's bad time is at least its bad cycles x this, so
+    /// a frame clock that does not advance cannot hide a dead sensor.
+    pub period_s: f64,
 }
 
 impl SafetyConfig {
     /// Defaults for a robot at a control period: rate limit = no-load speed x period,
-    /// fall at 50 deg of tilt, 5 stale cycles, every hardware-error bit.
+    /// fall at 50 deg of tilt, 5 stale cycles, every hardware-error bit; the IMU stale or
+    /// non-finite for 100 ms (the drivers already call it stale after 50 ms without a
+    /// sample, so 150 ms after its last one, a fraction of a fall's ~0.5 s) and a foot
+    /// board for 200 ms (the feet feed the policy, not the fall check); the first NaN/Inf
+    /// proposal.
     pub fn new(cfg: &RobotConfig, period_s: f64) -> Self {
         SafetyConfig {
             max_step_rad: std::array::from_fn(|j| (cfg.joints[j].motor.no_load_speed_rad_s * period_s) as f32),
             fall_tilt_rad: 50f32.to_radians(),
             max_stale_cycles: 5,
             hw_error_mask: 0xff,
+            imu_stale_ms: 100.0,
+            foot_stale_ms: 200.0,
+            max_nonfinite_cycles: 0,
+            period_s,
         }
     }
 }
@@ -134,6 +232,22 @@ pub struct Guard {
     max: [f32; JOINT_COUNT],
     last_safe: [f32; JOINT_COUNT],
     stale: [u32; JOINT_COUNT],
+    /// Since when the IMU has been bad: (frame time ns, bad checks so far).
+    imu_bad: Option<(u64, u32)>,
+    /// The same per foot board.
+    foot_bad: [Option<(u64, u32)>; 2],
+    /// Consecutive non-finite proposals.
+    nonfinite: u32,
+}
+
+/// For how long a sensor has been bad, ms, counting this check: the frame clock's time
+/// since the first bad frame, and at least one period per bad check after the first.
+fn bad_for_ms(since: &mut Option<(u64, u32)>, now_ns: u64, period_s: f64) -> f64 {
+    let (t0, n) = since.get_or_insert((now_ns, 0));
+    *n += 1;
+    let by_clock = now_ns.saturating_sub(*t0) as f64 / 1e6;
+    let by_cycles = f64::from(*n - 1) * period_s * 1e3;
+    by_clock.max(by_cycles)
 }
 
 /// Torso tilt from vertical of an IMU orientation (world from sensor), rad.
@@ -145,17 +259,55 @@ pub fn tilt_rad(q: &[f32; 4]) -> f32 {
 
 impl Guard {
     /// A guard whose last safe targets are `start` (rad).
-    pub fn new(robot: &RobotConfig, cfg: SafetyConfig, start: &[f32; JOINT_COUNT]) -> Self {
-        let min = std::array::from_fn(|j| robot.joints[j].min_rad as f32);
-        let max = std::array::from_fn(|j| robot.joints[j].max_rad as f32);
-        let last_safe = std::array::from_fn(|j| start[j].clamp(min[j], max[j]));
+    ///
+    /// A rate limit that is not a positive finite number freezes its joint (step 0), and
+    /// a non-finite start value starts at the joint's neutral angle: the guard never
+    /// writes NaN.
+    pub fn new(robot: &RobotConfig, mut cfg: SafetyConfig, start: &[f32; JOINT_COUNT]) -> Self {
+        let min: [f32; JOINT_COUNT] = std::array::from_fn(|j| robot.joints[j].min_rad as f32);
+        let max: [f32; JOINT_COUNT] = std::array::from_fn(|j| robot.joints[j].max_rad as f32);
+        for s in &mut cfg.max_step_rad {
+            if !(*s > 0.0 && s.is_finite()) {
+                *s = 0.0;
+            }
+        }
+        let neutral = robot.neutral_pose();
+        let last_safe = std::array::from_fn(|j| {
+            let q = if start[j].is_finite() {
+                start[j]
+            } else {
+                neutral[j] as f32
+            };
+            q.clamp(min[j], max[j])
+        });
         Guard {
             cfg,
             min,
             max,
             last_safe,
             stale: [0; JOINT_COUNT],
+            imu_bad: None,
+            foot_bad: [None; 2],
+            nonfinite: 0,
         }
+    }
+
+    /// The settings (after [`Guard::new`]'s sanitising).
+    pub fn config(&self) -> &SafetyConfig {
+        &self.cfg
+    }
+
+    /// `q` clamped to the joint limits (NaN stays NaN).
+    pub fn clamp_to_limits(&self, q: &[f32; JOINT_COUNT]) -> [f32; JOINT_COUNT] {
+        std::array::from_fn(|j| q[j].clamp(self.min[j], self.max[j]))
+    }
+
+    /// Before torque on: the first joint without a valid measured position (stale, or
+    /// not finite), as [`Fault::NoPose`]. A ramp needs a pose to start from.
+    pub fn check_start(&self, frame: &SensorFrame) -> Option<Fault> {
+        (0..JOINT_COUNT)
+            .find(|&j| frame.joints.status[j].stale || !frame.joints.position_rad[j].is_finite())
+            .map(|joint| Fault::NoPose { joint })
     }
 
     /// The last targets that passed the guard.
@@ -163,11 +315,14 @@ impl Guard {
         &self.last_safe
     }
 
-    /// Reset the last safe targets (e.g. to the measured pose after a ramp).
+    /// Reset the last safe targets (e.g. to the measured pose before the ramp), clamped
+    /// to the limits; a non-finite value keeps the joint's last safe target.
     #[allow(clippy::needless_range_loop)] // j indexes three parallel per-joint arrays
     pub fn set_last_safe(&mut self, q: &[f32; JOINT_COUNT]) {
         for j in 0..JOINT_COUNT {
-            self.last_safe[j] = q[j].clamp(self.min[j], self.max[j]);
+            if q[j].is_finite() {
+                self.last_safe[j] = q[j].clamp(self.min[j], self.max[j]);
+            }
         }
     }
 
@@ -179,16 +334,18 @@ impl Guard {
             flags: 0,
             fault: None,
         };
+        let mut nonfinite_fault = None;
         if proposed.iter().all(|v| v.is_finite()) {
+            self.nonfinite = 0;
             for j in 0..JOINT_COUNT {
                 let mut t = proposed[j];
-                if t < self.min[j] || t > self.max[j] {
+                if !(t >= self.min[j] && t <= self.max[j]) {
                     t = t.clamp(self.min[j], self.max[j]);
                     out.flags |= flags::CLAMPED;
                 }
                 let step = self.cfg.max_step_rad[j];
                 let d = t - self.last_safe[j];
-                if d.abs() > step {
+                if !(d.abs() <= step) {
                     t = self.last_safe[j] + step.copysign(d);
                     out.flags |= flags::RATE_LIMITED;
                 }
@@ -197,44 +354,104 @@ impl Guard {
             self.last_safe = out.targets;
         } else {
             out.flags |= flags::NONFINITE;
+            self.nonfinite = self.nonfinite.saturating_add(1);
+            if self.nonfinite > self.cfg.max_nonfinite_cycles {
+                nonfinite_fault = Some(Fault::NonFinite { cycles: self.nonfinite });
+            }
         }
-        out.fault = self.check(frame, &mut out.flags);
+        // A sensor fault first: a dead sensor is the likely cause of a NaN action.
+        out.fault = self.check(frame, &mut out.flags).or(nonfinite_fault);
         if out.fault.is_some() {
             out.flags |= flags::FAULT;
         }
         out
     }
 
-    /// Fault checks on a frame (also used while ramping and holding).
+    /// Fault checks on a frame (also used while ramping). Every comparison is written so
+    /// that NaN fails it.
     pub fn check(&mut self, frame: &SensorFrame, flags_out: &mut u32) -> Option<Fault> {
         let mut fault = None;
-        for j in 0..JOINT_COUNT {
-            let st = &frame.joints.status[j];
-            if st.stale {
-                self.stale[j] += 1;
+        let mut raise = |f: Fault| {
+            if fault.is_none() {
+                fault = Some(f);
+            }
+        };
+        let j = &frame.joints;
+        for k in 0..JOINT_COUNT {
+            let st = &j.status[k];
+            // A NaN reading is no reading.
+            if st.stale || !j.position_rad[k].is_finite() || !j.velocity_rad_s[k].is_finite() {
+                self.stale[k] = self.stale[k].saturating_add(1);
                 *flags_out |= flags::STALE;
-                if self.stale[j] > self.cfg.max_stale_cycles && fault.is_none() {
-                    fault = Some(Fault::Comm {
-                        joint: j,
-                        cycles: self.stale[j],
+                if self.stale[k] > self.cfg.max_stale_cycles {
+                    raise(Fault::Comm {
+                        joint: k,
+                        cycles: self.stale[k],
                     });
                 }
             } else {
-                self.stale[j] = 0;
+                self.stale[k] = 0;
             }
-            if st.hw_error & self.cfg.hw_error_mask != 0 && fault.is_none() {
-                fault = Some(Fault::Hardware {
-                    joint: j,
+            if st.hw_error & self.cfg.hw_error_mask != 0 {
+                raise(Fault::Hardware {
+                    joint: k,
                     bits: st.hw_error,
                 });
             }
         }
-        if fault.is_none() && !frame.imu.status.stale {
-            let tilt = tilt_rad(&frame.imu.orientation_wxyz);
-            if tilt > self.cfg.fall_tilt_rad {
-                fault = Some(Fault::Fall {
-                    tilt_deg: tilt.to_degrees(),
-                });
+
+        // The IMU: the fall check when it is alive, else its own clock runs.
+        let imu = &frame.imu;
+        let tilt = tilt_rad(&imu.orientation_wxyz);
+        let finite = imu
+            .specific_force_m_s2
+            .iter()
+            .chain(&imu.angular_rate_rad_s)
+            .all(|v| v.is_finite())
+            && tilt.is_finite();
+        let problem = if imu.status.stale {
+            Some(SensorProblem::Stale)
+        } else if !finite {
+            Some(SensorProblem::NonFinite)
+        } else {
+            None
+        };
+        match problem {
+            Some(problem) => {
+                *flags_out |= flags::IMU_STALE;
+                let ms = bad_for_ms(&mut self.imu_bad, frame.timestamp_ns, self.cfg.period_s);
+                if !(ms <= self.cfg.imu_stale_ms) {
+                    raise(Fault::Imu { problem, ms });
+                }
+            }
+            None => {
+                self.imu_bad = None;
+                if !(tilt <= self.cfg.fall_tilt_rad) {
+                    raise(Fault::Fall {
+                        tilt_deg: tilt.to_degrees(),
+                    });
+                }
+            }
+        }
+
+        // The foot boards.
+        for (side, foot) in frame.feet.iter().enumerate() {
+            let problem = if foot.status.stale {
+                Some(SensorProblem::Stale)
+            } else if !foot.force_n.iter().all(|v| v.is_finite()) {
+                Some(SensorProblem::NonFinite)
+            } else {
+                None
+            };
+            match problem {
+                Some(problem) => {
+                    *flags_out |= flags::FOOT_STALE;
+                    let ms = bad_for_ms(&mut self.foot_bad[side], frame.timestamp_ns, self.cfg.period_s);
+                    if !(ms <= self.cfg.foot_stale_ms) {
+                        raise(Fault::Foot { side, problem, ms });
+                    }
+                }
+                None => self.foot_bad[side] = None,
             }
         }
         fault
@@ -262,7 +479,176 @@ mod tests {
         for s in &mut f.joints.status {
             *s = DeviceStatus::default();
         }
+        for foot in &mut f.feet {
+            foot.status = DeviceStatus::default();
+        }
+        f.joints.position_rad = start;
         (cfg, g, f)
+    }
+
+    /// Guard `n` cycles of 10 ms from frame time `t0` (ms), holding the pose; the first
+    /// fault and the cycle it came in (1-based).
+    fn cycles(g: &mut Guard, f: &mut SensorFrame, t0_ms: u64, n: u64) -> Option<(u64, Fault, u32)> {
+        let p = *g.last_safe();
+        for k in 1..=n {
+            f.timestamp_ns = (t0_ms + 10 * k) * 1_000_000;
+            let out = g.guard(&p, f);
+            if let Some(fault) = out.fault {
+                return Some((k, fault, out.flags));
+            }
+        }
+        None
+    }
+
+    /// Regression (issue 14, defect 2): a NaN orientation read as upright (the gravity of
+    /// a NaN quaternion was the identity's), and a stale IMU skipped the fall check with no
+    /// end: the robot fell with `faults: []`.
+    #[test]
+    fn a_dead_or_nan_imu_is_a_fault_after_imu_stale_ms() {
+        let (cfg, mut g, mut f) = setup();
+        assert!(cycles(&mut g, &mut f, 0, 50).is_none(), "a healthy frame is no fault");
+        f.imu.orientation_wxyz = [f32::NAN; 4];
+        let (k, fault, fl) = cycles(&mut g, &mut f, 500, 50).expect("a NaN orientation is a fault");
+        assert_ne!(fl & flags::IMU_STALE, 0);
+        // 100 ms after the first bad frame (at cycle 1), i.e. at cycle 12 (110 ms > 100 ms).
+        assert_eq!(k, 12);
+        match fault {
+            Fault::Imu {
+                problem: SensorProblem::NonFinite,
+                ms,
+            } => assert!((ms - 110.0).abs() < 1e-9, "{ms}"),
+            other => panic!("{other:?}"),
+        }
+        assert!(
+            fault.describe(&cfg).starts_with("imu: not finite for 110 ms"),
+            "{}",
+            fault.describe(&cfg)
+        );
+
+        let (_, mut g, mut f) = setup();
+        f.imu.status.stale = true;
+        let (k, fault, _) = cycles(&mut g, &mut f, 0, 50).expect("a silent IMU is a fault");
+        assert_eq!(k, 12);
+        assert!(matches!(
+            fault,
+            Fault::Imu {
+                problem: SensorProblem::Stale,
+                ..
+            }
+        ));
+        // The frame clock alone: a clock that does not advance still counts the cycles.
+        let (_, mut g, mut f) = setup();
+        f.imu.specific_force_m_s2[2] = f32::INFINITY;
+        let p = *g.last_safe();
+        let first = (1..=50).find(|_| g.guard(&p, &f).fault.is_some());
+        assert_eq!(first, Some(12));
+        // Alive again before its time: the clock restarts.
+        let (_, mut g, mut f) = setup();
+        f.imu.status.stale = true;
+        assert!(cycles(&mut g, &mut f, 0, 8).is_none());
+        f.imu.status.stale = false;
+        assert!(cycles(&mut g, &mut f, 80, 1).is_none());
+        f.imu.status.stale = true;
+        assert!(cycles(&mut g, &mut f, 90, 11).is_none());
+    }
+
+    /// Regression (issue 14, defect 2): a silent foot board read 0 N all run, unflagged.
+    #[test]
+    fn a_silent_foot_board_is_flagged_and_faults_after_foot_stale_ms() {
+        let (cfg, mut g, mut f) = setup();
+        f.feet[1].status.stale = true;
+        f.feet[1].force_n = [0.0; marta_config::FOOT_SENSOR_COUNT];
+        let p = *g.last_safe();
+        f.timestamp_ns = 10_000_000;
+        let out = g.guard(&p, &f);
+        assert_ne!(out.flags & flags::FOOT_STALE, 0, "flagged from the first cycle");
+        assert!(out.fault.is_none());
+        let (k, fault, _) = cycles(&mut g, &mut f, 10, 50).expect("a silent foot board is a fault");
+        assert_eq!(k, 21, "200 ms after the first stale frame");
+        assert!(
+            fault
+                .describe(&cfg)
+                .starts_with("foot board: right foot stale for 210 ms"),
+            "{}",
+            fault.describe(&cfg)
+        );
+        let (_, mut g, mut f) = setup();
+        f.feet[0].force_n[2] = f32::NAN;
+        assert!(matches!(
+            cycles(&mut g, &mut f, 0, 50),
+            Some((
+                _,
+                Fault::Foot {
+                    side: 0,
+                    problem: SensorProblem::NonFinite,
+                    ..
+                },
+                _
+            ))
+        ));
+    }
+
+    /// Regression (issue 14, defect 3): an all-NaN policy was held for ever with no fault
+    /// (the run ended with exit 0).
+    #[test]
+    fn a_nan_proposal_is_held_and_a_fault() {
+        let (cfg, mut g, f) = setup();
+        let before = *g.last_safe();
+        let out = g.guard(&[f32::NAN; JOINT_COUNT], &f);
+        assert_eq!(out.targets, before);
+        assert_eq!(out.fault, Some(Fault::NonFinite { cycles: 1 }));
+        assert!(out.fault.unwrap().describe(&cfg).contains("NaN/Inf for 1 cycles"));
+        // With a tolerance, held until it runs out.
+        let (_, _, f) = setup();
+        let mut sc = SafetyConfig::new(&cfg, 0.01);
+        sc.max_nonfinite_cycles = 2;
+        let mut g = Guard::new(&cfg, sc, &before);
+        assert!(g.guard(&[f32::NAN; JOINT_COUNT], &f).fault.is_none());
+        assert!(g.guard(&[f32::NAN; JOINT_COUNT], &f).fault.is_none());
+        assert_eq!(
+            g.guard(&[f32::NAN; JOINT_COUNT], &f).fault,
+            Some(Fault::NonFinite { cycles: 3 })
+        );
+    }
+
+    /// A NaN joint reading is no reading: a comm fault after `max_stale_cycles`.
+    #[test]
+    fn a_nan_joint_reading_is_stale() {
+        let (_, mut g, mut f) = setup();
+        f.joints.position_rad[2] = f32::NAN;
+        let p = *g.last_safe();
+        for _ in 0..5 {
+            let out = g.guard(&p, &f);
+            assert!(out.fault.is_none());
+            assert_ne!(out.flags & flags::STALE, 0);
+        }
+        assert_eq!(g.guard(&p, &f).fault, Some(Fault::Comm { joint: 2, cycles: 6 }));
+        let (_, g, mut f) = setup();
+        assert!(g.check_start(&f).is_none());
+        f.joints.position_rad[4] = f32::INFINITY;
+        assert_eq!(g.check_start(&f), Some(Fault::NoPose { joint: 4 }));
+    }
+
+    /// Settings that are NaN fail safe: a NaN rate limit freezes the joint instead of
+    /// letting any step through, a NaN tilt limit is a fall.
+    #[test]
+    fn nan_settings_fail_safe() {
+        let (cfg, _, f) = setup();
+        let start = cfg.neutral_pose().map(|v| v as f32);
+        let mut sc = SafetyConfig::new(&cfg, 0.01);
+        sc.max_step_rad[3] = f32::NAN;
+        sc.fall_tilt_rad = f32::NAN;
+        let mut g = Guard::new(&cfg, sc, &start);
+        let mut p = start;
+        p[3] += 0.5;
+        let out = g.guard(&p, &f);
+        assert_eq!(out.targets[3], start[3]);
+        assert!(matches!(out.fault, Some(Fault::Fall { .. })));
+        // A NaN start value never becomes a NaN target.
+        let mut nan_start = start;
+        nan_start[0] = f32::NAN;
+        let g = Guard::new(&cfg, SafetyConfig::new(&cfg, 0.01), &nan_start);
+        assert!(g.last_safe().iter().all(|v| v.is_finite()));
     }
 
     #[test]

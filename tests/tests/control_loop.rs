@@ -1,6 +1,6 @@
 //! The control loop against the simulated robot: it keeps Marta standing with a
-//! hold-still policy without allocating, holds on NaN, stops safely on a fall, and a
-//! dry run never enables torque.
+//! hold-still policy without allocating, holds on NaN and stops, stops safely on a fall,
+//! and a dry run never enables torque.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -234,20 +234,44 @@ fn the_shipped_kick_runs_its_clip_without_allocating_per_cycle() {
     );
 }
 
+/// A policy that answers NaN on the robot (0 / 0 at the task's ball offset; finite on the
+/// load-time checks' random observations) is held at the last safe targets, and that is a
+/// fault: hold, then torque off (regression, issue 14: it was held to the end of the run,
+/// which reported no fault). The file that runs on tract must do the same: tract's Tanh
+/// turned the NaN into -1 on every joint, and the robot was driven to its lower limits.
 #[test]
-fn a_nan_policy_is_held_at_the_last_safe_targets_and_reported() {
-    let r = run("nan.onnx", 3.0, false, None, u64::MAX);
-    assert_eq!(r.report.nonfinite_cycles, r.report.cycles);
-    assert!(r.probe.sim.link_pose(0).translation.z > 0.5, "fell");
-    let log = read_log(r.log.unwrap()).unwrap();
+fn a_nan_policy_is_held_at_the_last_safe_targets_and_is_a_fault() {
     let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
-    for rec in log.records.iter().filter(|x| x.flags & flags::NONFINITE != 0) {
-        for (j, jc) in cfg.joints.iter().enumerate() {
-            assert!(
-                (f64::from(rec.target_rad[j]) - jc.neutral_rad).abs() < 1e-5,
-                "{}",
-                jc.name
-            );
+    for (name, backend) in [("nan_on_robot.onnx", "native"), ("nan_on_robot_tract.onnx", "tract")] {
+        let r = run(name, 3.0, false, None, u64::MAX);
+        assert_eq!(r.report.policy_backend, backend);
+        assert_eq!(r.report.ended_by, "fault", "{name}: {:?}", r.report);
+        assert_eq!(r.report.cycles, 1, "{name}");
+        assert_eq!(r.report.nonfinite_cycles, 1, "{name}");
+        assert!(
+            r.report.faults[0].starts_with("policy: the action was NaN/Inf"),
+            "{:?}",
+            r.report.faults
+        );
+        assert!(r.report.hold_cycles > 0);
+        assert_eq!(r.probe.enables, vec![true, false]);
+        assert!(r.probe.sim.link_pose(0).translation.z > 0.5, "{name}: fell");
+        let log = read_log(r.log.unwrap()).unwrap();
+        let held: Vec<_> = log
+            .records
+            .iter()
+            .filter(|x| x.flags & (flags::NONFINITE | flags::HOLD) != 0)
+            .collect();
+        assert!(!held.is_empty());
+        for rec in held {
+            for (j, jc) in cfg.joints.iter().enumerate() {
+                assert!(
+                    (f64::from(rec.target_rad[j]) - jc.neutral_rad).abs() < 1e-5,
+                    "{name}: {} held at {}",
+                    jc.name,
+                    rec.target_rad[j]
+                );
+            }
         }
     }
 }
