@@ -33,7 +33,7 @@ use plotters::prelude::*;
 use serde::Serialize;
 
 use crate::load_config;
-use crate::policy_cmd::expected_for_file;
+use crate::policy_cmd::{load_policy, LoadedPolicy};
 
 /// Torso tilt beyond which an episode does not count as upright, deg.
 const MAX_TILT_DEG: f64 = 45.0;
@@ -218,20 +218,19 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         "--torque-scale must be positive"
     );
     let cfg = Arc::new(load_config(&a.config)?);
-    let bytes = std::fs::read(&a.policy).with_context(|| format!("cannot read policy {}", a.policy.display()))?;
+    // The contract, checked as `marta run` does (one loader), before any episode.
+    let LoadedPolicy {
+        policy,
+        rate_hz: rate,
+        expected,
+        bytes,
+    } = load_policy(&cfg, &a.policy, None)?;
     let reference = ReferenceMotion::load(&a.reference)
         .with_context(|| format!("cannot load reference motion {}", a.reference.display()))?;
     reference
         .check_robot(&cfg)
         .with_context(|| format!("reference motion {}", a.reference.display()))?;
 
-    // The contract, checked as `marta run` does, before any episode.
-    let rate = crate::policy_cmd::peek_rate(&a.policy, &bytes, &cfg)?;
-    if !(rate > 0.0 && rate <= 1000.0) {
-        bail!("{}: rate {rate} Hz is outside (0, 1000]", a.policy.display());
-    }
-    let expected = expected_for_file(&cfg, rate, &a.policy, &bytes)?;
-    let policy = Policy::from_bytes(&a.policy, &bytes, &expected)?;
     let contract = policy.contract().clone();
     drop(policy);
     check_clip(&contract, &reference, &a.reference, a.json)?;

@@ -15,6 +15,11 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+// First: its `println!`/`print!` (EPIPE is a clean end, not a panic) shadow std's in every
+// module below.
+#[macro_use]
+mod out;
+
 #[cfg(feature = "sim")]
 mod bench_bus;
 #[cfg(feature = "sim")]

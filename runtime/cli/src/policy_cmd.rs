@@ -1,9 +1,9 @@
 //! `marta policy ...`: the contract a policy must carry, and checking a policy file.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
-use marta_runtime::contract::{Contract, ACTION_SIZE, OBS_LAYOUT, OBS_SIZE};
+use marta_runtime::contract::{check_rate_hz, Contract, ACTION_SIZE, OBS_LAYOUT, OBS_SIZE};
 use marta_runtime::policy::Policy;
 
 use crate::load_config;
@@ -82,22 +82,55 @@ pub fn expected_contract(cfg: &marta_config::RobotConfig, rate_hz: f64, clip: &s
 }
 
 /// The contract the robot expects of the policy file `bytes` at `rate_hz`
-/// ([`Contract::for_policy_file`]).
+/// ([`Contract::for_policy_file`]); the rate is checked ([`check_rate_hz`]).
 pub fn expected_for_file(
     cfg: &marta_config::RobotConfig,
     rate_hz: f64,
     path: &std::path::Path,
     bytes: &[u8],
 ) -> anyhow::Result<Contract> {
+    check_rate_hz(rate_hz).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let file = marta_runtime::policy::read_contract(path, bytes)?;
     Ok(Contract::for_policy_file(cfg, 1.0 / rate_hz, &file))
+}
+
+/// A policy file loaded and checked against the robot.
+pub struct LoadedPolicy {
+    /// The policy.
+    pub policy: Policy,
+    /// The rate it runs at, Hz.
+    pub rate_hz: f64,
+    /// The contract it was checked against.
+    pub expected: Contract,
+    /// The file's bytes (for more copies of the policy, one per thread).
+    pub bytes: Vec<u8>,
+}
+
+/// The one way `marta policy check`, `policy infer`, `run` and `eval` load a policy, so
+/// that a file one of them refuses, the others refuse with the same line: read it, take
+/// the rate asked for or the file's own, check the rate ([`check_rate_hz`]), then the
+/// contract, start pose and graph ([`Policy::from_bytes`]), all before torque is enabled.
+pub fn load_policy(cfg: &marta_config::RobotConfig, path: &Path, rate_hz: Option<f64>) -> anyhow::Result<LoadedPolicy> {
+    let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("cannot read policy {}: {e}", path.display()))?;
+    let rate_hz = match rate_hz {
+        Some(r) => r,
+        None => peek_rate(path, &bytes, cfg)?,
+    };
+    let expected = expected_for_file(cfg, rate_hz, path, &bytes)?;
+    let policy = Policy::from_bytes(path, &bytes, &expected)?;
+    Ok(LoadedPolicy {
+        policy,
+        rate_hz,
+        expected,
+        bytes,
+    })
 }
 
 /// Run a `marta policy` command.
 pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
     match cmd {
         PolicyCommand::Contract(a) => {
-            anyhow::ensure!(a.rate > 0.0, "--rate must be positive");
+            check_rate_hz(a.rate).map_err(|e| anyhow::anyhow!("--rate: {e}"))?;
             let cfg = load_config(&a.config)?;
             #[allow(unused_mut)] // only changed with the simulator's reference loader
             let mut c = expected_contract(&cfg, a.rate, &a.clip, a.clip_duration);
@@ -139,19 +172,12 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
         }
         PolicyCommand::Check(a) => {
             let cfg = load_config(&a.config)?;
-            let bytes =
-                std::fs::read(&a.policy).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", a.policy.display()))?;
-            // Read the policy's own rate first when none is given.
-            let rate = match a.rate {
-                Some(r) => r,
-                None => peek_rate(&a.policy, &bytes, &cfg)?,
-            };
-            let mut expected = expected_contract(&cfg, rate, "", 0.0);
-            let mut policy = Policy::from_bytes(&a.policy, &bytes, &expected)?;
-            expected.reference_clip = policy.contract().reference_clip.clone();
+            let LoadedPolicy {
+                mut policy, rate_hz, ..
+            } = load_policy(&cfg, &a.policy, a.rate)?;
             let parity = policy.parity_with_tract(64)?;
             println!(
-                "{}: contract v{} ok at {rate} Hz, clip \"{}\", backend {} {:?}, |native - tract| <= {parity:e}",
+                "{}: contract v{} ok at {rate_hz} Hz, clip \"{}\", backend {} {:?}, |native - tract| <= {parity:e}",
                 a.policy.display(),
                 policy.contract().version,
                 policy.contract().reference_clip,
@@ -162,11 +188,7 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
         }
         PolicyCommand::Infer(a) => {
             let cfg = load_config(&a.config)?;
-            let bytes =
-                std::fs::read(&a.policy).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", a.policy.display()))?;
-            let rate = peek_rate(&a.policy, &bytes, &cfg)?;
-            let expected = expected_contract(&cfg, rate, "", 0.0);
-            let mut policy = Policy::from_bytes(&a.policy, &bytes, &expected)?;
+            let mut policy = load_policy(&cfg, &a.policy, None)?.policy;
             let text =
                 std::fs::read_to_string(&a.obs).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", a.obs.display()))?;
             let rows: Vec<Vec<f32>> = serde_json::from_str(&text)
@@ -191,14 +213,11 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
     }
 }
 
-/// The control rate recorded in a policy's metadata, Hz.
+/// The control rate recorded in a policy's metadata, Hz (the metadata reader refuses a
+/// period that is not finite or shorter than `1 / MAX_RATE_HZ`).
 pub fn peek_rate(path: &std::path::Path, bytes: &[u8], _cfg: &marta_config::RobotConfig) -> anyhow::Result<f64> {
     let c = marta_runtime::policy::read_contract(path, bytes)?;
-    anyhow::ensure!(
-        c.control_period_s > 0.0,
-        "{}: control period {} s is not positive",
-        path.display(),
-        c.control_period_s
-    );
-    Ok(1.0 / c.control_period_s)
+    let rate = 1.0 / c.control_period_s;
+    check_rate_hz(rate).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(rate)
 }

@@ -14,7 +14,7 @@ use marta_runtime::rt::{self, RtOptions};
 use marta_runtime::safety::{Guard, SafetyConfig};
 
 use crate::load_config;
-use crate::policy_cmd::expected_for_file;
+use crate::policy_cmd::{load_policy, LoadedPolicy};
 
 /// Which robot to run on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -90,23 +90,20 @@ struct RunSummary {
     upright_at_end: Option<bool>,
 }
 
-/// Run `marta run`.
+/// Run `marta run`. A run that ended by a fault (or with any fault reported, a failed
+/// torque off included) prints its summary, then exits non-zero with the faults as the
+/// message.
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let cfg = load_config(&a.config)?;
-    let bytes = std::fs::read(&a.policy).with_context(|| format!("cannot read policy {}", a.policy.display()))?;
-    let rate = match a.rate {
-        Some(r) => r,
-        None => crate::policy_cmd::peek_rate(&a.policy, &bytes, &cfg)?,
-    };
-    if !(rate > 0.0 && rate <= 1000.0) {
-        bail!("rate {rate} Hz is outside (0, 1000]");
-    }
     if a.seconds < 0.0 {
         bail!("--seconds must be >= 0");
     }
-    let expected = expected_for_file(&cfg, rate, &a.policy, &bytes)?;
     // Refused here, before torque is ever enabled.
-    let mut policy = Policy::from_bytes(&a.policy, &bytes, &expected)?;
+    let LoadedPolicy {
+        mut policy,
+        rate_hz: rate,
+        ..
+    } = load_policy(&cfg, &a.policy, a.rate)?;
 
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -191,6 +188,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             r.policy_backend,
             if r.faults.is_empty() { "none".to_string() } else { r.faults.join("; ") }
         );
+    }
+    let r = &summary.report;
+    if r.ended_by == "fault" || !r.faults.is_empty() {
+        bail!("the run ended by {}: {}", r.ended_by, r.faults.join("; "));
     }
     Ok(())
 }
