@@ -30,6 +30,10 @@
 //! See [`Contract`]: version, observation layout, action mapping, control period,
 //! joint order, joint limits, robot hash, reference clip, start pose.
 
+// Safety comparisons are written `!(x <= limit)` so that NaN fails them (DESIGN §7): the
+// negation is the point, not a readability slip.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use std::fmt::Write as _;
 
 use marta_config::config::RobotConfig;

@@ -18,6 +18,10 @@
 //! is an overrun, counted and flagged in the log, and the loop goes on at the next
 //! deadline still ahead.
 
+// Safety comparisons are written `!(x <= limit)` so that NaN fails them (DESIGN §7): the
+// negation is the point, not a readability slip.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 

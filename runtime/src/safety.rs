@@ -23,6 +23,10 @@
 //! makes the loop hold the last safe targets for a moment, then turn torque off
 //! (DESIGN §7).
 
+// Safety comparisons are written `!(x <= limit)` so that NaN fails them (DESIGN §7): the
+// negation is the point, not a readability slip.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
 
