@@ -188,6 +188,10 @@ pub struct LoopReport {
     pub rate_limited_cycles: u64,
     /// Cycles with a stale joint.
     pub stale_cycles: u64,
+    /// Cycles with the IMU stale or not finite (no fall check possible).
+    pub imu_stale_cycles: u64,
+    /// Cycles with a foot board stale or not finite.
+    pub foot_stale_cycles: u64,
     /// `"duration"`, `"signal"`, `"fault"` or `"error"`.
     pub ended_by: &'static str,
     /// Torque was enabled at some point.
@@ -280,6 +284,8 @@ impl<'a> ControlLoop<'a> {
                 clamped_cycles: 0,
                 rate_limited_cycles: 0,
                 stale_cycles: 0,
+                imu_stale_cycles: 0,
+                foot_stale_cycles: 0,
                 ended_by: "",
                 torque_enabled: false,
                 torque_off_at_end: false,
@@ -540,6 +546,8 @@ impl<'a> ControlLoop<'a> {
         r.clamped_cycles += u64::from(f & flags::CLAMPED != 0);
         r.rate_limited_cycles += u64::from(f & flags::RATE_LIMITED != 0);
         r.stale_cycles += u64::from(f & flags::STALE != 0);
+        r.imu_stale_cycles += u64::from(f & flags::IMU_STALE != 0);
+        r.foot_stale_cycles += u64::from(f & flags::FOOT_STALE != 0);
     }
 
     fn log(&mut self, f: u32, timings_ns: [u32; 6], phase: f32, lateness_ns: u64) {
@@ -644,6 +652,8 @@ mod tests {
         enables: Vec<bool>,
         /// Joint readings stale from the start (a servo that never answers).
         dead_joint: Option<usize>,
+        /// The IMU goes silent at this time, ns (stale, its last values kept).
+        imu_dies_at_ns: Option<u64>,
     }
 
     impl Robot for Tape {
@@ -658,7 +668,10 @@ mod tests {
             }
             f.imu.specific_force_m_s2 = [0.0, 0.0, 9.81];
             f.imu.orientation_wxyz = [1.0, 0.0, 0.0, 0.0];
-            f.imu.status = DeviceStatus::default();
+            f.imu.status = DeviceStatus {
+                stale: self.imu_dies_at_ns.is_some_and(|t| self.t_ns >= t),
+                ..DeviceStatus::default()
+            };
             for foot in &mut f.feet {
                 foot.force_n = [5.0; marta_config::FOOT_SENSOR_COUNT];
                 foot.status = DeviceStatus::default();
@@ -694,10 +707,14 @@ mod tests {
     }
 
     fn run_on(tape: &mut Tape, cfg: &RobotConfig, policy: &mut Policy, ramp_s: f64) -> LoopReport {
+        run_for(tape, cfg, policy, ramp_s, 0.05)
+    }
+
+    fn run_for(tape: &mut Tape, cfg: &RobotConfig, policy: &mut Policy, ramp_s: f64, seconds: f64) -> LoopReport {
         let guard = Guard::new(cfg, SafetyConfig::new(cfg, 0.01), &tape.pose);
         let lc = LoopConfig {
             period_ns: 10_000_000,
-            duration_ns: 50_000_000,
+            duration_ns: (seconds * 1e9) as u64,
             ramp_s,
             hold_s: 0.05,
             dry_run: false,
@@ -737,6 +754,7 @@ mod tests {
                 writes: Vec::new(),
                 enables: Vec::new(),
                 dead_joint: None,
+                imu_dies_at_ns: None,
             };
             let report = run_on(&mut tape, &cfg, &mut policy, ramp_s);
             assert_eq!(report.ended_by, "duration", "ramp {ramp_s}: {:?}", report.faults);
@@ -775,6 +793,7 @@ mod tests {
             writes: Vec::new(),
             enables: Vec::new(),
             dead_joint: Some(3),
+            imu_dies_at_ns: None,
         };
         let report = run_on(&mut tape, &cfg, &mut policy, 0.5);
         assert_eq!(report.ended_by, "fault");
@@ -786,6 +805,31 @@ mod tests {
         assert!(tape.writes.is_empty());
         assert_eq!(tape.enables, vec![false], "only the final torque off");
         assert!(!report.torque_enabled);
+    }
+
+    /// Regression (issue 14, defect 2): an IMU silenced 2 s into a run left the policy
+    /// running on frozen values to the end, with no fault and exit 0 (the fall check was
+    /// skipped while the IMU was stale). Through the loop: a fault 100 ms after it went
+    /// silent (SafetyConfig::imu_stale_ms), then hold and torque off.
+    #[test]
+    fn an_imu_that_goes_silent_mid_run_is_a_fault_after_imu_stale_ms() {
+        let (cfg, mut policy) = hold_policy();
+        let mut tape = Tape {
+            t_ns: 0,
+            pose: cfg.neutral_pose().map(|v| v as f32),
+            writes: Vec::new(),
+            enables: Vec::new(),
+            dead_joint: None,
+            imu_dies_at_ns: Some(2_000_000_000),
+        };
+        let report = run_for(&mut tape, &cfg, &mut policy, 0.5, 10.0);
+        assert_eq!(report.ended_by, "fault", "{:?}", report.faults);
+        assert!(report.faults[0].starts_with("imu: stale for 110 ms"), "{:?}", report.faults);
+        // Silent from t = 2.0 s (the read of cycle 200); the fault 11 cycles later.
+        assert_eq!(report.ramp_cycles + report.cycles, 211);
+        assert_eq!(report.imu_stale_cycles, 12);
+        assert!(report.hold_cycles > 0);
+        assert_eq!(tape.enables, vec![true, false]);
     }
 
     #[test]
