@@ -824,7 +824,11 @@ mod tests {
         };
         let report = run_for(&mut tape, &cfg, &mut policy, 0.5, 10.0);
         assert_eq!(report.ended_by, "fault", "{:?}", report.faults);
-        assert!(report.faults[0].starts_with("imu: stale for 110 ms"), "{:?}", report.faults);
+        assert!(
+            report.faults[0].starts_with("imu: stale for 110 ms"),
+            "{:?}",
+            report.faults
+        );
         // Silent from t = 2.0 s (the read of cycle 200); the fault 11 cycles later.
         assert_eq!(report.ramp_cycles + report.cycles, 211);
         assert_eq!(report.imu_stale_cycles, 12);
