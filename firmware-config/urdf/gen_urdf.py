@@ -20,9 +20,23 @@ import tomllib
 HERE = pathlib.Path(__file__).resolve().parent
 CONFIG = tomllib.loads((HERE.parent / "marta.toml").read_text())
 LIMITS = {j["name"]: (math.radians(j["min_deg"]), math.radians(j["max_deg"])) for j in CONFIG["joints"]}
-STALL = {"MX-64": 7.3, "AX-12": 1.5}          # N m, datasheet maximum
-SPEED = {"MX-64": 78 * 2 * math.pi / 60, "AX-12": 59 * 2 * math.pi / 60}  # rad/s
 SERVO = {j["name"]: j["servo"] for j in CONFIG["joints"]}
+SUPPLY_V = {b["name"]: b["supply_voltage_v"] for b in CONFIG["buses"]}
+BUS = {j["name"]: j["bus"] for j in CONFIG["joints"]}
+RPM = 2 * math.pi / 60
+
+
+def motor_at(servo, volts):
+    """Stall torque (N m) and no-load speed (rad/s) at the bus's supply voltage: the
+    datasheet lines of firmware-config/src/servo.rs (ServoModel::motor_at), which the
+    simulator uses; a test (firmware-config/tests/urdf_limits.rs) checks they agree."""
+    if servo == "MX-64":  # (12 V, 6.0 N m, 63 rpm) .. (14.8 V, 7.3 N m, 78 rpm)
+        t = (volts - 12.0) / (14.8 - 12.0)
+        return 6.0 + t * (7.3 - 6.0), (63.0 + t * (78.0 - 63.0)) * RPM
+    if servo == "AX-12":  # (12 V, 1.5 N m, 59 rpm), proportional to the voltage
+        k = volts / 12.0
+        return 1.5 * k, 59.0 * RPM * k
+    raise SystemExit(f"gen_urdf.py: unknown servo model {servo!r}")
 
 # ---- dimensions (m) and masses (kg): estimates ------------------------------
 SOLE_TO_ANKLE = 0.045      # ankle pitch/roll axes above the sole
@@ -125,13 +139,13 @@ def link(name, mass, shape, collision_name=None):
 
 def joint(name, parent, child, xyz, axis):
     lo, hi = LIMITS[name]
-    servo = SERVO[name]
+    effort, speed = motor_at(SERVO[name], SUPPLY_V[BUS[name]])
     out.append(f"""  <joint name="{name}" type="revolute">
     <parent link="{parent}"/>
     <child link="{child}"/>
     <origin xyz="{v3(xyz)}" rpy="0 0 0"/>
     <axis xyz="{v3(axis)}"/>
-    <limit lower="{lo:.6f}" upper="{hi:.6f}" effort="{STALL[servo]}" velocity="{SPEED[servo]:.3f}"/>
+    <limit lower="{lo:.6f}" upper="{hi:.6f}" effort="{effort:.3f}" velocity="{speed:.3f}"/>
   </joint>""")
 
 
@@ -177,7 +191,7 @@ print(f"""<?xml version="1.0"?>
      ESTIMATES: every length, mass and inertia (no public model of Marta exists).
      Total mass {TOTAL:.2f} kg, standing height {height:.3f} m, sole at z = -{PELVIS_TO_LEG + HIP_YAW_DROP + THIGH + SHIN + SOLE_TO_ANKLE:.3f} m
      below the pelvis origin. z up, x forward, y left. Effort = stall torque (N m) and
-     velocity = no-load speed (rad/s) at 14.8 V (MX-64) / 12 V (AX-12). -->
+     velocity = no-load speed (rad/s), each at its bus's supply voltage in marta.toml. -->
 <robot name="marta">""")
 print("\n".join(out))
 print("</robot>")

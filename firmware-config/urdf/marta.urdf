@@ -5,7 +5,7 @@
      ESTIMATES: every length, mass and inertia (no public model of Marta exists).
      Total mass 8.00 kg, standing height 1.025 m, sole at z = -0.545 m
      below the pelvis origin. z up, x forward, y left. Effort = stall torque (N m) and
-     velocity = no-load speed (rad/s) at 14.8 V (MX-64) / 12 V (AX-12). -->
+     velocity = no-load speed (rad/s), each at its bus's supply voltage in marta.toml. -->
 <robot name="marta">
   <link name="pelvis">
     <inertial>
@@ -402,174 +402,174 @@
     <child link="waist_yaw_link"/>
     <origin xyz="0.0000 0.0000 0.0600" rpy="0 0 0"/>
     <axis xyz="0.0000 0.0000 1.0000"/>
-    <limit lower="-0.439125" upper="0.767596" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.439125" upper="0.767596" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="HipPitch" type="revolute">
     <parent link="waist_yaw_link"/>
     <child link="waist_pitch_link"/>
     <origin xyz="0.0000 0.0000 0.0000" rpy="0 0 0"/>
     <axis xyz="0.0000 1.0000 0.0000"/>
-    <limit lower="-0.532325" upper="0.963422" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.532325" upper="0.963422" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="HipRoll" type="revolute">
     <parent link="waist_pitch_link"/>
     <child link="torso"/>
     <origin xyz="0.0000 0.0000 0.0000" rpy="0 0 0"/>
     <axis xyz="1.0000 0.0000 0.0000"/>
-    <limit lower="-0.856957" upper="1.734857" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.856957" upper="1.734857" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="NeckYaw" type="revolute">
     <parent link="torso"/>
     <child link="neck_link"/>
     <origin xyz="0.0000 0.0000 0.2500" rpy="0 0 0"/>
     <axis xyz="0.0000 0.0000 1.0000"/>
-    <limit lower="-2.612758" upper="2.612758" effort="1.5" velocity="6.178"/>
+    <limit lower="-2.612758" upper="2.612758" effort="1.500" velocity="6.178"/>
   </joint>
   <joint name="HeadPitch" type="revolute">
     <parent link="neck_link"/>
     <child link="head"/>
     <origin xyz="0.0000 0.0000 0.0400" rpy="0 0 0"/>
     <axis xyz="0.0000 1.0000 0.0000"/>
-    <limit lower="-2.612758" upper="2.612758" effort="1.5" velocity="6.178"/>
+    <limit lower="-2.612758" upper="2.612758" effort="1.500" velocity="6.178"/>
   </joint>
   <joint name="LeftShoulderPitch" type="revolute">
     <parent link="torso"/>
     <child link="left_shoulder_link"/>
     <origin xyz="0.0000 0.1150 0.2150" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-0.785398" upper="1.570796" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.785398" upper="1.570796" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="LeftShoulderRoll" type="revolute">
     <parent link="left_shoulder_link"/>
     <child link="left_upper_arm"/>
     <origin xyz="0.0000 0.0000 0.0000" rpy="0 0 0"/>
     <axis xyz="1.0000 0.0000 0.0000"/>
-    <limit lower="-0.523599" upper="0.610865" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.523599" upper="0.610865" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="LeftElbowPitch" type="revolute">
     <parent link="left_upper_arm"/>
     <child link="left_forearm"/>
     <origin xyz="0.0000 0.0000 -0.1400" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-2.162463" upper="2.295108" effort="7.3" velocity="8.168"/>
+    <limit lower="-2.162463" upper="2.295108" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="LeftLegYaw" type="revolute">
     <parent link="pelvis"/>
     <child link="left_hip_yaw_link"/>
     <origin xyz="0.0000 0.0500 -0.0400" rpy="0 0 0"/>
     <axis xyz="0.0000 0.0000 1.0000"/>
-    <limit lower="-1.284039" upper="2.275909" effort="7.3" velocity="8.168"/>
+    <limit lower="-1.284039" upper="2.275909" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="LeftPelvisRoll" type="revolute">
     <parent link="left_hip_yaw_link"/>
     <child link="left_hip_roll_link"/>
     <origin xyz="0.0000 0.0000 -0.0400" rpy="0 0 0"/>
     <axis xyz="1.0000 0.0000 0.0000"/>
-    <limit lower="-0.278205" upper="1.257161" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.278205" upper="1.257161" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="LeftPelvisPitch" type="revolute">
     <parent link="left_hip_roll_link"/>
     <child link="left_thigh"/>
     <origin xyz="0.0000 0.0000 0.0000" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-0.710349" upper="1.492257" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.710349" upper="1.492257" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="LeftKneePitch" type="revolute">
     <parent link="left_thigh"/>
     <child link="left_shin"/>
     <origin xyz="0.0000 0.0000 -0.2100" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-1.530305" upper="1.207768" effort="7.3" velocity="8.168"/>
+    <limit lower="-1.530305" upper="1.207768" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="LeftAnklePitch" type="revolute">
     <parent link="left_shin"/>
     <child link="left_ankle_link"/>
     <origin xyz="0.0000 0.0000 -0.2100" rpy="0 0 0"/>
     <axis xyz="0.0000 1.0000 0.0000"/>
-    <limit lower="-0.211708" upper="1.191711" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.211708" upper="1.191711" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="LeftAnkleRoll" type="revolute">
     <parent link="left_ankle_link"/>
     <child link="left_foot"/>
     <origin xyz="0.0000 0.0000 0.0000" rpy="0 0 0"/>
     <axis xyz="1.0000 0.0000 0.0000"/>
-    <limit lower="-0.499513" upper="1.002343" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.499513" upper="1.002343" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="LeftFingersPitch" type="revolute">
     <parent link="left_foot"/>
     <child link="left_toe"/>
     <origin xyz="0.0825 0.0000 -0.0300" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-0.474031" upper="1.267458" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.474031" upper="1.267458" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="RightShoulderPitch" type="revolute">
     <parent link="torso"/>
     <child link="right_shoulder_link"/>
     <origin xyz="0.0000 -0.1150 0.2150" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-0.785398" upper="1.570796" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.785398" upper="1.570796" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="RightShoulderRoll" type="revolute">
     <parent link="right_shoulder_link"/>
     <child link="right_upper_arm"/>
     <origin xyz="0.0000 0.0000 0.0000" rpy="0 0 0"/>
     <axis xyz="-1.0000 0.0000 0.0000"/>
-    <limit lower="-0.523599" upper="0.610865" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.523599" upper="0.610865" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="RightElbowPitch" type="revolute">
     <parent link="right_upper_arm"/>
     <child link="right_forearm"/>
     <origin xyz="0.0000 0.0000 -0.1400" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-2.062979" upper="2.155482" effort="7.3" velocity="8.168"/>
+    <limit lower="-2.062979" upper="2.155482" effort="6.000" velocity="6.597"/>
   </joint>
   <joint name="RightLegYaw" type="revolute">
     <parent link="pelvis"/>
     <child link="right_hip_yaw_link"/>
     <origin xyz="0.0000 -0.0500 -0.0400" rpy="0 0 0"/>
     <axis xyz="0.0000 0.0000 -1.0000"/>
-    <limit lower="-0.841249" upper="1.745329" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.841249" upper="1.745329" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="RightPelvisRoll" type="revolute">
     <parent link="right_hip_yaw_link"/>
     <child link="right_hip_roll_link"/>
     <origin xyz="0.0000 0.0000 -0.0400" rpy="0 0 0"/>
     <axis xyz="-1.0000 0.0000 0.0000"/>
-    <limit lower="-0.329169" upper="0.857829" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.329169" upper="0.857829" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="RightPelvisPitch" type="revolute">
     <parent link="right_hip_roll_link"/>
     <child link="right_thigh"/>
     <origin xyz="0.0000 0.0000 0.0000" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-0.843169" upper="1.682323" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.843169" upper="1.682323" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="RightKneePitch" type="revolute">
     <parent link="right_thigh"/>
     <child link="right_shin"/>
     <origin xyz="0.0000 0.0000 -0.2100" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-1.530305" upper="1.207768" effort="7.3" velocity="8.168"/>
+    <limit lower="-1.530305" upper="1.207768" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="RightAnklePitch" type="revolute">
     <parent link="right_shin"/>
     <child link="right_ankle_link"/>
     <origin xyz="0.0000 0.0000 -0.2100" rpy="0 0 0"/>
     <axis xyz="0.0000 1.0000 0.0000"/>
-    <limit lower="-0.194953" upper="0.986286" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.194953" upper="0.986286" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="RightAnkleRoll" type="revolute">
     <parent link="right_ankle_link"/>
     <child link="right_foot"/>
     <origin xyz="0.0000 0.0000 0.0000" rpy="0 0 0"/>
     <axis xyz="-1.0000 0.0000 0.0000"/>
-    <limit lower="-0.640885" upper="1.349314" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.640885" upper="1.349314" effort="7.300" velocity="8.168"/>
   </joint>
   <joint name="RightFingersPitch" type="revolute">
     <parent link="right_foot"/>
     <child link="right_toe"/>
     <origin xyz="0.0825 0.0000 -0.0300" rpy="0 0 0"/>
     <axis xyz="0.0000 -1.0000 0.0000"/>
-    <limit lower="-0.744732" upper="1.314582" effort="7.3" velocity="8.168"/>
+    <limit lower="-0.744732" upper="1.314582" effort="7.300" velocity="8.168"/>
   </joint>
 </robot>
