@@ -18,7 +18,12 @@ Processing, in this order:
 
 1. **Decode** every frame (OpenCV). A file that is missing, empty, not a video, or whose
    container declares more frames than can be decoded (a truncated download) is refused.
-2. **Estimate** the pose of each frame.
+2. **Estimate** the pose of each frame, tracking from frame to frame. Then a frame
+   without a confident pose (step 3) next to one with it is looked at again: a crop around
+   the neighbour's person (1.6 times its landmarks' extent), scaled to 384 px, in
+   BlazePose's single-image mode (its person detector misses people who are small in the
+   frame, e.g. a run-up seen from afar). A crop pose that is confident replaces the frame's
+   (``recovered``); this repeats outwards from the good frames until nothing changes.
 3. **Judge** each frame: it is *low-visibility* when no person was found in it, or when
    the mean visibility of the 12 trunk and leg landmarks (shoulders, hips, knees, ankles,
    heels, toes) is below
@@ -112,6 +117,10 @@ DEFAULT_MIN_VISIBILITY = 0.5
 DEFAULT_MAX_GAP = 5
 DEFAULT_CUTOFF_HZ = 8.0
 FILTER_ORDER = 2
+#: Second pass (module doc, step 2): the crop around the neighbour's person is this many
+#: times the landmarks' extent, scaled to CROP_PX on its long side.
+CROP_MARGIN = 1.6
+CROP_PX = 384
 #: The cut-off never goes above this fraction of the Nyquist rate (fps / 2).
 MAX_CUTOFF_OF_NYQUIST = 0.8
 
@@ -178,7 +187,7 @@ def decode(path: Path):
             cap.release()
     if not opened or not frames:
         if looks_like_mp4(path):
-            raise Refusal(f"an MP4 container ({size} bytes) with no decodable video frame: truncated or damaged")
+            raise Refusal(f"truncated or damaged MP4: the container ({size} bytes) has no decodable video frame")
         raise Refusal(f"not a video that can be decoded ({size} bytes; OpenCV/FFmpeg found no video stream)")
     if declared > len(frames):
         raise Refusal(
@@ -190,8 +199,24 @@ def decode(path: Path):
     return frames, float(fps), (int(w), int(h))
 
 
-def estimate(frames, model_complexity: int, settings: dict):
-    """BlazePose on every frame: world (n,33,3), image (n,33,2) px, visibility (n,33), detected (n,)."""
+def judged_visibility(vis, detected):
+    """Per frame: the mean visibility of JUDGED_LANDMARKS (0 where no person was found)."""
+    import numpy as np
+
+    idx = [LANDMARK_NAMES.index(k) for k in JUDGED_LANDMARKS]
+    return np.where(detected, vis[:, idx].mean(axis=1), 0.0)
+
+
+def _store(r, i, world, image, vis, to_px):
+    for j, (lw, li) in enumerate(zip(r.pose_world_landmarks.landmark, r.pose_landmarks.landmark)):
+        world[i, j] = (lw.x, lw.y, lw.z)
+        image[i, j] = to_px(li.x, li.y)
+        vis[i, j] = li.visibility
+
+
+def estimate(frames, model_complexity: int, settings: dict, min_visibility: float):
+    """BlazePose on every frame (module doc, step 2): world (n,33,3), image (n,33,2) px,
+    visibility (n,33), detected (n,), recovered (n,) (found again in a zoomed crop)."""
     import cv2
     import numpy as np
 
@@ -203,6 +228,7 @@ def estimate(frames, model_complexity: int, settings: dict):
         image = np.zeros((n, LANDMARK_COUNT, 2))
         vis = np.zeros((n, LANDMARK_COUNT))
         detected = np.zeros(n, dtype=bool)
+        recovered = np.zeros(n, dtype=bool)
         h, w = frames[0].shape[:2]
         with mp.solutions.pose.Pose(
             static_image_mode=settings["static_image_mode"],
@@ -217,11 +243,49 @@ def estimate(frames, model_complexity: int, settings: dict):
                 if r.pose_world_landmarks is None or r.pose_landmarks is None:
                     continue
                 detected[i] = True
-                for j, (lw, li) in enumerate(zip(r.pose_world_landmarks.landmark, r.pose_landmarks.landmark)):
-                    world[i, j] = (lw.x, lw.y, lw.z)
-                    image[i, j] = (li.x * w, li.y * h)
-                    vis[i, j] = li.visibility
-    return world, image, vis, detected
+                _store(r, i, world, image, vis, lambda x, y: (x * w, y * h))
+        # Second pass: a frame without a confident pose next to one with it is looked at
+        # again in a crop around the neighbour's person, scaled to CROP_PX (BlazePose's
+        # detector misses people that are small in the frame), until nothing changes.
+        good = judged_visibility(vis, detected) >= min_visibility
+        tried = set()
+        if good.all() or not good.any():
+            return world, image, vis, detected, recovered
+        with mp.solutions.pose.Pose(
+            static_image_mode=True,
+            model_complexity=model_complexity,
+            enable_segmentation=False,
+            min_detection_confidence=settings["min_detection_confidence"],
+        ) as still:
+            changed = True
+            while changed and good.any() and not good.all():
+                changed = False
+                for i in range(n):
+                    if good[i]:
+                        continue
+                    for j in (i - 1, i + 1):
+                        if not (0 <= j < n and good[j]) or (i, j) in tried:
+                            continue
+                        tried.add((i, j))
+                        lo, hi = image[j].min(axis=0), image[j].max(axis=0)
+                        c, half = (lo + hi) / 2, 0.5 * CROP_MARGIN * (hi - lo).max() + 10.0
+                        x0, y0 = int(max(c[0] - half, 0)), int(max(c[1] - half, 0))
+                        x1, y1 = int(min(c[0] + half, w)), int(min(c[1] + half, h))
+                        if x1 - x0 < 8 or y1 - y0 < 8:
+                            continue
+                        scale = CROP_PX / max(x1 - x0, y1 - y0)
+                        crop = cv2.resize(frames[i][y0:y1, x0:x1], None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+                        r = still.process(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB))
+                        if r.pose_world_landmarks is None or r.pose_landmarks is None:
+                            continue
+                        ch, cw = crop.shape[:2]
+                        cand = [np.zeros((1, LANDMARK_COUNT, 3)), np.zeros((1, LANDMARK_COUNT, 2)), np.zeros((1, LANDMARK_COUNT))]
+                        _store(r, 0, *cand, lambda x, y: (x0 + x * cw / scale, y0 + y * ch / scale))
+                        if judged_visibility(cand[2], np.array([True]))[0] >= min_visibility:
+                            world[i], image[i], vis[i] = cand[0][0], cand[1][0], cand[2][0]
+                            detected[i] = recovered[i] = good[i] = changed = True
+                            break
+    return world, image, vis, detected, recovered
 
 
 def runs(mask):
@@ -248,8 +312,7 @@ def fill(world, image, vis, detected, min_visibility: float, max_gap: int):
     import numpy as np
 
     n = len(detected)
-    legs = [LANDMARK_NAMES.index(k) for k in JUDGED_LANDMARKS]
-    leg_vis = np.where(detected, vis[:, legs].mean(axis=1), 0.0)
+    leg_vis = judged_visibility(vis, detected)
     low = ~detected | ~(leg_vis >= min_visibility)
     if not detected.any():
         raise Refusal(f"no person detected in any of the {n} frames")
@@ -332,7 +395,7 @@ def extract(video: Path, args) -> tuple[dict, dict]:
         "min_tracking_confidence": 0.5,
     }
     t0 = time.perf_counter()
-    world, image, vis, detected = estimate(frames, MODEL_COMPLEXITY, settings)
+    world, image, vis, detected, recovered = estimate(frames, MODEL_COMPLEXITY, settings, args.min_visibility)
     timings["estimate_s"] = time.perf_counter() - t0
     n = len(frames)
     low, leg_vis = fill(world, image, vis, detected, args.min_visibility, args.max_gap)
@@ -366,6 +429,7 @@ def extract(video: Path, args) -> tuple[dict, dict]:
         },
         "summary": {
             "detected_frames": int(detected.sum()),
+            "recovered_frames": [int(i) for i in np.flatnonzero(recovered)],
             "filled_frames": [int(i) for i in np.flatnonzero(low)],
             "mean_judged_visibility": round(float(leg_vis.mean()), 4),
             "min_judged_visibility": round(float(leg_vis.min()), 4),
@@ -376,6 +440,7 @@ def extract(video: Path, args) -> tuple[dict, dict]:
                 "index": i,
                 "t_s": round(i / fps, 6),
                 "detected": bool(detected[i]),
+                "recovered": bool(recovered[i]),
                 "filled": bool(low[i]),
                 "world": [[round(float(c), 5) for c in p] for p in world[i]],
                 "image": [[round(float(c), 2) for c in p] for p in image[i]],
@@ -420,6 +485,7 @@ def main(argv=None) -> int:
         "frames": n,
         "fps": doc["video"]["fps"],
         "detected_frames": s["detected_frames"],
+        "recovered_frames": s["recovered_frames"],
         "filled_frames": s["filled_frames"],
         "mean_judged_visibility": s["mean_judged_visibility"],
         "decode_s": round(timings["decode_s"], 4),
