@@ -1,11 +1,35 @@
 #!/usr/bin/env bash
 # Create (or reuse) the project's Python environment .venv with the pinned packages of
-# requirements.txt, and the pose extractor's .venv-pose with those of requirements-pose.txt. Reinstalls only when requirements.txt changed since the last
-# successful install (stamp .venv/.requirements.sha256), so torch's ~3 GB is fetched
-# once per environment, not per test run.
+# requirements.txt (and the pose extractor's .venv-pose, see setup_pose below).
+# Reinstalls only when requirements.txt changed since the last successful install
+# (stamp .venv/.requirements.sha256), so torch's ~3 GB is fetched once per environment,
+# not per test run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v python3 >/dev/null || { echo "python3 not found" >&2; exit 1; }
+# The pose extractor's environment (.venv-pose, requirements-pose.txt: mediapipe, opencv,
+# scipy, matplotlib; `marta motion from-video` runs tools/pose from it). Same stamping as
+# .venv (.venv-pose/.requirements.sha256): reinstalled only when requirements-pose.txt
+# changed. `setup-python.sh --pose` makes only this one (scripts/test.sh, before the Rust
+# tests: the CLI tests of `marta motion from-video` run the extractor).
+setup_pose() {
+  if [ ! -x .venv-pose/bin/python ]; then
+    echo "setup-python: creating .venv-pose" >&2
+    python3 -m venv .venv-pose
+  fi
+  want_pose=$(sha256sum requirements-pose.txt | cut -d' ' -f1)
+  have_pose=$(cat .venv-pose/.requirements.sha256 2>/dev/null || true)
+  if [ "$want_pose" != "$have_pose" ]; then
+    echo "setup-python: installing requirements-pose.txt into .venv-pose" >&2
+    .venv-pose/bin/python -m pip install --quiet --upgrade pip
+    .venv-pose/bin/python -m pip install --quiet -r requirements-pose.txt
+    echo "$want_pose" > .venv-pose/.requirements.sha256
+  fi
+}
+if [ "${1:-}" = "--pose" ]; then
+  setup_pose
+  exit 0
+fi
 if [ ! -x .venv/bin/python ]; then
   echo "setup-python: creating .venv" >&2
   python3 -m venv .venv
@@ -42,18 +66,4 @@ if ! .venv/bin/python -c "import marta_policy" 2>/dev/null; then
   echo "setup-python: installing policy-export into .venv" >&2
   .venv/bin/python -m pip install --quiet --no-deps -e policy-export
 fi
-# The pose extractor's environment (.venv-pose, requirements-pose.txt: mediapipe, opencv,
-# scipy, matplotlib; `marta motion from-video` runs tools/pose from it). Same stamping as
-# .venv (.venv-pose/.requirements.sha256): reinstalled only when requirements-pose.txt changed.
-if [ ! -x .venv-pose/bin/python ]; then
-  echo "setup-python: creating .venv-pose" >&2
-  python3 -m venv .venv-pose
-fi
-want_pose=$(sha256sum requirements-pose.txt | cut -d' ' -f1)
-have_pose=$(cat .venv-pose/.requirements.sha256 2>/dev/null || true)
-if [ "$want_pose" != "$have_pose" ]; then
-  echo "setup-python: installing requirements-pose.txt into .venv-pose" >&2
-  .venv-pose/bin/python -m pip install --quiet --upgrade pip
-  .venv-pose/bin/python -m pip install --quiet -r requirements-pose.txt
-  echo "$want_pose" > .venv-pose/.requirements.sha256
-fi
+setup_pose

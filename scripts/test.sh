@@ -6,6 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 1; }
 command -v python3 >/dev/null || { echo "python3 not found (needed by the URDF generator check)" >&2; exit 1; }
+# The pose extractor's environment first: the CLI tests of `marta motion from-video` run it.
+bash scripts/setup-python.sh --pose
 # The pyo3 binding (sim/python, marta-sim-py) is an extension module: it is tested from
 # Python below, after setup-python.sh built it into .venv.
 cargo test --workspace --exclude marta-sim-py --locked "$@"
@@ -16,4 +18,6 @@ cargo test --workspace --exclude marta-sim-py --locked "$@"
 bash scripts/setup-python.sh
 # The hil Python suite, the simulator's binding and Gymnasium environments, and the
 # export path for real: a tiny SAC run -> ONNX -> parity -> the runtime loads and runs it.
-.venv/bin/python -m pytest -q hil-tests/python sim/python/tests policy-export/tests
+# tools/pose/tests runs the pose extractor from .venv-pose (6_freekick against its committed
+# landmark file, and bad input).
+.venv/bin/python -m pytest -q hil-tests/python sim/python/tests policy-export/tests tools/pose/tests
