@@ -24,6 +24,7 @@
 pub mod deepmimic;
 pub mod ik;
 pub mod keypoints;
+pub mod landmarks;
 pub mod reference;
 pub mod replay;
 pub mod retarget;
