@@ -21,6 +21,8 @@ mod bench_bus;
 mod bench_loop;
 #[cfg(feature = "sim")]
 mod eval_cmd;
+#[cfg(feature = "sim")]
+mod from_video_cmd;
 mod log_cmd;
 #[cfg(feature = "sim")]
 mod log_plot;

@@ -34,6 +34,8 @@ pub enum MotionCommand {
     /// Teleport the simulated robot through a reference and report foot heights and
     /// how far its ankles are from the reference's.
     Replay(ReplayArgs),
+    /// From a video of a human kick to a reference: pose (BlazePose), landmark file, retarget.
+    FromVideo(crate::from_video_cmd::FromVideoArgs),
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -125,6 +127,7 @@ pub fn run(cmd: MotionCommand) -> anyhow::Result<()> {
         MotionCommand::Retarget(a) => retarget(a),
         MotionCommand::Plot(a) => plot(&a),
         MotionCommand::Replay(a) => replay(a),
+        MotionCommand::FromVideo(a) => crate::from_video_cmd::run(a),
     }
 }
 
