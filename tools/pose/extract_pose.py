@@ -394,9 +394,11 @@ def extract(video: Path, args) -> tuple[dict, dict]:
         "min_detection_confidence": 0.5,
         "min_tracking_confidence": 0.5,
     }
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     world, image, vis, detected, recovered = estimate(frames, MODEL_COMPLEXITY, settings, args.min_visibility)
     timings["estimate_s"] = time.perf_counter() - t0
+    # CPU time of all the process's threads: the pose's cost whatever else the machine runs.
+    timings["estimate_cpu_s"] = time.process_time() - c0
     n = len(frames)
     low, leg_vis = fill(world, image, vis, detected, args.min_visibility, args.max_gap)
     cutoff = lowpass(world, image, fps, args.cutoff_hz)
@@ -491,6 +493,7 @@ def main(argv=None) -> int:
         "decode_s": round(timings["decode_s"], 4),
         "estimate_s": round(timings["estimate_s"], 4),
         "estimate_frames_per_s": round(n / timings["estimate_s"], 2),
+        "estimate_cpu_s": round(timings["estimate_cpu_s"], 4),
         "total_s": round(total, 4),
     }
     if args.json:
