@@ -6,18 +6,27 @@
 //! into a preallocated wait-free SPSC ring (`rtrb`); it never blocks and never
 //! allocates. When the ring is full the record is dropped and counted.
 //!
-//! File layout:
+//! File layout (version 2):
 //!
 //! ```text
-//! "MARTALOG" | u32 LE version | u32 LE header length | JSON header
-//! block*:     "BLK1" | u32 LE payload length | u32 LE CRC-32 of payload | payload
+//! "MARTALOG" | u32 LE version | u32 LE header length | u32 LE CRC-32 of the header | JSON header
+//! block*:     "BLK2" | u32 LE payload length | u32 LE record count
+//!                    | u32 LE CRC-32 of (payload length, record count, payload) | payload
 //! payload:    (u16 LE record length | postcard Record)*
 //! ```
 //!
 //! The writer writes a whole block with one `write_all` (every [`BLOCK_RECORDS`]
 //! records or [`BLOCK_INTERVAL`]), so after a crash or SIGKILL the file reads back up to
-//! its last complete block; [`read_log`] stops at the first short or corrupt block and
-//! says so.
+//! its last complete block.
+//!
+//! [`read_log`] survives corruption: the header is checksummed (a flipped bit is a
+//! refusal, never a renamed joint); a block that fails its checks is skipped and reading
+//! resynchronises at the next block magic whose block passes its CRC; inside a valid
+//! block each record is validated on its own (its length, an exact postcard decode) and
+//! a bad one is skipped and counted. [`Log`] reports what was intact and what was not.
+//!
+//! Version 1 (no header CRC, blocks without a record count) is refused with a message
+//! saying so: its blocks are not version 2 blocks.
 
 use std::fs::File;
 use std::io::{Read, Write};
@@ -34,10 +43,16 @@ use crate::contract::{ACTION_SIZE, OBS_SIZE};
 
 /// File magic.
 pub const MAGIC: &[u8; 8] = b"MARTALOG";
-/// Format version.
-pub const VERSION: u32 = 1;
+/// Format version (2: checksummed header, blocks carry their record count).
+pub const VERSION: u32 = 2;
 /// Block magic.
-pub const BLOCK_MAGIC: &[u8; 4] = b"BLK1";
+pub const BLOCK_MAGIC: &[u8; 4] = b"BLK2";
+/// Bytes before a block's payload: magic, payload length, record count, CRC-32.
+pub const BLOCK_HEADER: usize = 16;
+/// Bytes before the JSON header: magic, version, header length, header CRC-32.
+pub const FILE_HEADER: usize = 20;
+/// Largest JSON header read back, bytes (25 joint names and a command line).
+pub const MAX_HEADER_BYTES: usize = 1 << 20;
 /// Records per block at most.
 pub const BLOCK_RECORDS: usize = 50;
 /// A partial block is written after this long.
@@ -153,6 +168,31 @@ pub struct LogHeader {
     pub source: String,
 }
 
+impl LogHeader {
+    /// What a header must be: one name per joint of the records ([`JOINT_COUNT`]), each
+    /// non-empty and unique, and a finite control period in (0, 1] s.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.joints.len() != JOINT_COUNT {
+            return Err(format!(
+                "the header lists {} joints, the records carry {JOINT_COUNT}",
+                self.joints.len()
+            ));
+        }
+        for (i, j) in self.joints.iter().enumerate() {
+            if j.trim().is_empty() {
+                return Err(format!("joint {i} has an empty name"));
+            }
+            if let Some(k) = self.joints[..i].iter().position(|o| o == j) {
+                return Err(format!("joint {i} \"{j}\" has the name of joint {k}"));
+            }
+        }
+        if !(self.period_s > 0.0 && self.period_s <= 1.0) {
+            return Err(format!("control period {} s is outside (0, 1]", self.period_s));
+        }
+        Ok(())
+    }
+}
+
 /// Recorder errors.
 #[derive(Debug, thiserror::Error)]
 pub enum RecorderError {
@@ -206,12 +246,17 @@ impl Recorder {
     /// Create the file, write the header, start the writer thread.
     pub fn create(path: impl AsRef<Path>, header: &LogHeader) -> Result<Recorder, RecorderError> {
         let path = path.as_ref().to_path_buf();
+        header.validate().map_err(|what| RecorderError::Format {
+            path: path.clone(),
+            what,
+        })?;
         let mut file = File::create(&path).map_err(io(&path))?;
         let json = serde_json::to_vec(header).expect("header serialises");
-        let mut head = Vec::with_capacity(16 + json.len());
+        let mut head = Vec::with_capacity(FILE_HEADER + json.len());
         head.extend_from_slice(MAGIC);
         head.extend_from_slice(&VERSION.to_le_bytes());
         head.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        head.extend_from_slice(&crc32fast::hash(&json).to_le_bytes());
         head.extend_from_slice(&json);
         file.write_all(&head).map_err(io(&path))?;
         let (producer, mut consumer) = rtrb::RingBuffer::<Slot>::new(RING_CAPACITY);
@@ -221,7 +266,7 @@ impl Recorder {
         let writer = std::thread::Builder::new()
             .name("flight-recorder".into())
             .spawn(move || {
-                let mut block: Vec<u8> = Vec::with_capacity(12 + BLOCK_RECORDS * SLOT_SIZE);
+                let mut block: Vec<u8> = Vec::with_capacity(BLOCK_HEADER + BLOCK_RECORDS * SLOT_SIZE);
                 let mut n = 0usize;
                 let mut since = Instant::now();
                 loop {
@@ -231,20 +276,20 @@ impl Recorder {
                         got = true;
                         if n == 0 {
                             block.clear();
-                            block.extend_from_slice(&[0u8; 12]);
+                            block.extend_from_slice(&[0u8; BLOCK_HEADER]);
                         }
                         let len = u16::from_le_bytes([slot[0], slot[1]]) as usize;
                         block.extend_from_slice(&slot[..2 + len]);
                         n += 1;
                         if n == BLOCK_RECORDS {
-                            flush_block(&mut file, &mut block, &path2)?;
+                            flush_block(&mut file, &mut block, n, &path2)?;
                             written2.fetch_add(n as u64, Ordering::Release);
                             n = 0;
                             since = Instant::now();
                         }
                     }
                     if n > 0 && (finishing || since.elapsed() >= BLOCK_INTERVAL) {
-                        flush_block(&mut file, &mut block, &path2)?;
+                        flush_block(&mut file, &mut block, n, &path2)?;
                         written2.fetch_add(n as u64, Ordering::Release);
                         n = 0;
                         since = Instant::now();
@@ -332,12 +377,20 @@ impl Drop for Recorder {
     }
 }
 
-fn flush_block(file: &mut File, block: &mut [u8], path: &Path) -> Result<(), RecorderError> {
-    let payload_len = (block.len() - 12) as u32;
-    let crc = crc32fast::hash(&block[12..]);
+fn block_crc(len_and_count: &[u8], payload: &[u8]) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    h.update(len_and_count);
+    h.update(payload);
+    h.finalize()
+}
+
+fn flush_block(file: &mut File, block: &mut [u8], records: usize, path: &Path) -> Result<(), RecorderError> {
+    let payload_len = (block.len() - BLOCK_HEADER) as u32;
     block[..4].copy_from_slice(BLOCK_MAGIC);
     block[4..8].copy_from_slice(&payload_len.to_le_bytes());
-    block[8..12].copy_from_slice(&crc.to_le_bytes());
+    block[8..12].copy_from_slice(&(records as u32).to_le_bytes());
+    let crc = block_crc(&block[4..12], &block[BLOCK_HEADER..]);
+    block[12..16].copy_from_slice(&crc.to_le_bytes());
     file.write_all(block).map_err(io(path))
 }
 
@@ -346,76 +399,205 @@ fn flush_block(file: &mut File, block: &mut [u8], path: &Path) -> Result<(), Rec
 pub struct Log {
     /// The header.
     pub header: LogHeader,
-    /// Every record of every complete block.
+    /// Every intact record, in file order.
     pub records: Vec<Record>,
     /// Why reading stopped before the end of the file, if it did (a crash mid-block).
     pub truncated: Option<String>,
+    /// Records skipped inside blocks that pass their CRC (a record that does not decode,
+    /// or a record count the payload does not hold).
+    pub skipped_records: u64,
+    /// Corrupt stretches skipped over, one line each (where, why, where reading resumed).
+    pub corrupt: Vec<String>,
 }
 
-/// Read a flight log, up to its last complete, intact block.
+impl Log {
+    /// One line: intact records, skipped records and corrupt stretches; `None` for a
+    /// clean, complete log.
+    pub fn damage(&self) -> Option<String> {
+        if self.skipped_records == 0 && self.corrupt.is_empty() && self.truncated.is_none() {
+            return None;
+        }
+        let mut parts = vec![format!(
+            "{} records intact, {} bad records skipped, {} corrupt stretches skipped",
+            self.records.len(),
+            self.skipped_records,
+            self.corrupt.len()
+        )];
+        parts.extend(self.corrupt.iter().cloned());
+        parts.extend(self.truncated.iter().map(|t| format!("truncated: {t}")));
+        Some(parts.join("; "))
+    }
+}
+
+/// Why a block at some offset is not read.
+enum BadBlock {
+    /// The file ends inside it (a crash mid-write, if nothing valid follows).
+    Short(String),
+    /// It fails a check.
+    Corrupt(String),
+}
+
+/// A block that passes its checks: payload range, record count, end offset.
+struct Block {
+    payload: std::ops::Range<usize>,
+    count: usize,
+    end: usize,
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().expect("4 bytes"))
+}
+
+fn parse_block(bytes: &[u8], at: usize) -> Result<Block, BadBlock> {
+    let Some(head) = bytes.get(at..at + BLOCK_HEADER) else {
+        return Err(BadBlock::Short(format!("incomplete block header at byte {at}")));
+    };
+    if &head[..4] != BLOCK_MAGIC {
+        return Err(BadBlock::Corrupt(format!("no block magic at byte {at}")));
+    }
+    let (len, count, crc) = (u32_at(head, 4) as usize, u32_at(head, 8) as usize, u32_at(head, 12));
+    if len > BLOCK_RECORDS * SLOT_SIZE || count > BLOCK_RECORDS {
+        return Err(BadBlock::Corrupt(format!(
+            "block at byte {at} claims {len} bytes and {count} records (at most {} and {BLOCK_RECORDS})",
+            BLOCK_RECORDS * SLOT_SIZE
+        )));
+    }
+    let payload = at + BLOCK_HEADER..at + BLOCK_HEADER + len;
+    let Some(data) = bytes.get(payload.clone()) else {
+        return Err(BadBlock::Short(format!(
+            "block at byte {at} cut short ({} of {len} bytes)",
+            bytes.len() - at - BLOCK_HEADER
+        )));
+    };
+    if block_crc(&head[4..12], data) != crc {
+        return Err(BadBlock::Corrupt(format!("block at byte {at} fails its CRC")));
+    }
+    Ok(Block {
+        end: payload.end,
+        payload,
+        count,
+    })
+}
+
+/// The next offset at or after `from` where a block passes its checks.
+fn next_valid_block(bytes: &[u8], from: usize) -> Option<usize> {
+    let mut at = from;
+    while at + BLOCK_HEADER <= bytes.len() {
+        let k = bytes[at..].windows(4).position(|w| w == BLOCK_MAGIC)?;
+        at += k;
+        if parse_block(bytes, at).is_ok() {
+            return Some(at);
+        }
+        at += 1;
+    }
+    None
+}
+
+/// Decode one block's records; a record that fails (its length runs past the payload,
+/// or it is not exactly one postcard [`Record`]) is skipped and counted. Returns the
+/// records skipped, including those the block's count promises that its framing does not
+/// reach.
+fn read_records(payload: &[u8], count: usize, out: &mut Vec<Record>) -> u64 {
+    let (mut p, mut seen, mut skipped) = (0usize, 0u64, 0u64);
+    while let Some(l) = payload.get(p..p + 2) {
+        let n = u16::from_le_bytes([l[0], l[1]]) as usize;
+        // A length that runs past the payload leaves the rest of it unframed.
+        let Some(rec) = payload.get(p + 2..p + 2 + n) else {
+            break;
+        };
+        seen += 1;
+        match postcard::take_from_bytes::<Record>(rec) {
+            Ok((r, rest)) if rest.is_empty() => out.push(r),
+            _ => skipped += 1,
+        }
+        p += 2 + n;
+    }
+    skipped + (count as u64).saturating_sub(seen)
+}
+
+/// Read a flight log: every intact record of every block that passes its checks,
+/// resynchronising after a corrupt stretch, with what was skipped (see [`Log`]).
 pub fn read_log(path: impl AsRef<Path>) -> Result<Log, RecorderError> {
     let path = path.as_ref();
     let mut bytes = Vec::new();
     File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
         .map_err(io(path))?;
+    parse_log(&bytes, path)
+}
+
+/// [`read_log`] of bytes in memory; `path` names them in errors.
+pub fn parse_log(bytes: &[u8], path: &Path) -> Result<Log, RecorderError> {
     let fmt = |what: String| RecorderError::Format {
         path: path.to_path_buf(),
         what,
     };
-    if bytes.len() < 16 || &bytes[..8] != MAGIC {
+    if bytes.len() < 12 || &bytes[..8] != MAGIC {
         return Err(fmt("not a Marta flight log (bad magic)".into()));
     }
-    let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+    let version = u32_at(bytes, 8);
+    if version == 1 {
+        return Err(fmt(format!(
+            "format version 1 (no header checksum, blocks without a record count); this marta reads version {VERSION}: read it with the marta that wrote it"
+        )));
+    }
     if version != VERSION {
         return Err(fmt(format!("format version {version}, this reader knows {VERSION}")));
     }
-    let hlen = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes")) as usize;
-    let header: LogHeader = bytes
-        .get(16..16 + hlen)
-        .ok_or_else(|| fmt("header cut short".into()))
-        .and_then(|h| serde_json::from_slice(h).map_err(|e| fmt(format!("header: {e}"))))?;
-    let mut at = 16 + hlen;
-    let mut records = Vec::new();
-    let mut truncated = None;
-    while at < bytes.len() {
-        let Some(head) = bytes.get(at..at + 12) else {
-            truncated = Some(format!("incomplete block header at byte {at}"));
-            break;
-        };
-        if &head[..4] != BLOCK_MAGIC {
-            truncated = Some(format!("bad block magic at byte {at}"));
-            break;
-        }
-        let len = u32::from_le_bytes(head[4..8].try_into().expect("4 bytes")) as usize;
-        let crc = u32::from_le_bytes(head[8..12].try_into().expect("4 bytes"));
-        let Some(payload) = bytes.get(at + 12..at + 12 + len) else {
-            truncated = Some(format!(
-                "block at byte {at} cut short ({} of {len} bytes)",
-                bytes.len() - at - 12
-            ));
-            break;
-        };
-        if crc32fast::hash(payload) != crc {
-            truncated = Some(format!("block at byte {at} fails its CRC"));
-            break;
-        }
-        let mut p = 0;
-        while p + 2 <= payload.len() {
-            let n = u16::from_le_bytes([payload[p], payload[p + 1]]) as usize;
-            let rec = payload
-                .get(p + 2..p + 2 + n)
-                .ok_or_else(|| fmt(format!("record cut short in block at byte {at}")))?;
-            records.push(postcard::from_bytes(rec).map_err(|e| fmt(format!("record in block at byte {at}: {e}")))?);
-            p += 2 + n;
-        }
-        at += 12 + len;
+    if bytes.len() < FILE_HEADER {
+        return Err(fmt("header cut short".into()));
     }
-    Ok(Log {
+    let hlen = u32_at(bytes, 12) as usize;
+    if hlen > MAX_HEADER_BYTES {
+        return Err(fmt(format!(
+            "header length {hlen} bytes is more than {MAX_HEADER_BYTES} (a corrupt header)"
+        )));
+    }
+    let json = bytes
+        .get(FILE_HEADER..FILE_HEADER + hlen)
+        .ok_or_else(|| fmt("header cut short".into()))?;
+    if crc32fast::hash(json) != u32_at(bytes, 16) {
+        return Err(fmt(
+            "the header fails its CRC (a corrupt header: joint names and period cannot be trusted)".into(),
+        ));
+    }
+    let header: LogHeader = serde_json::from_slice(json).map_err(|e| fmt(format!("header: {e}")))?;
+    header.validate().map_err(|e| fmt(format!("header: {e}")))?;
+    let mut log = Log {
         header,
-        records,
-        truncated,
-    })
+        records: Vec::new(),
+        truncated: None,
+        skipped_records: 0,
+        corrupt: Vec::new(),
+    };
+    let mut at = FILE_HEADER + hlen;
+    while at < bytes.len() {
+        match parse_block(bytes, at) {
+            Ok(b) => {
+                log.skipped_records += read_records(&bytes[b.payload], b.count, &mut log.records);
+                at = b.end;
+            }
+            Err(bad) => match (next_valid_block(bytes, at + 1), bad) {
+                (Some(next), BadBlock::Short(why) | BadBlock::Corrupt(why)) => {
+                    log.corrupt.push(format!(
+                        "{why}: skipped {} bytes to the next valid block at byte {next}",
+                        next - at
+                    ));
+                    at = next;
+                }
+                (None, BadBlock::Short(why)) => {
+                    log.truncated = Some(why);
+                    break;
+                }
+                (None, BadBlock::Corrupt(why)) => {
+                    log.corrupt
+                        .push(format!("{why}: no valid block in the last {} bytes", bytes.len() - at));
+                    break;
+                }
+            },
+        }
+    }
+    Ok(log)
 }
 
 #[cfg(test)]
@@ -424,11 +606,35 @@ mod tests {
 
     fn header() -> LogHeader {
         LogHeader {
-            joints: vec!["a".into()],
+            joints: (0..JOINT_COUNT).map(|j| format!("joint{j}")).collect(),
             period_s: 0.01,
             obs_layout: "x:1".into(),
             source: "test".into(),
         }
+    }
+
+    /// A log of `n` records (cycle k, obs[102] = k), its bytes, and where each block starts.
+    fn written(n: u64) -> (tempfile::TempDir, PathBuf, Vec<u8>, Vec<usize>) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("log.bin");
+        let mut rec = Recorder::create(&path, &header()).unwrap();
+        for k in 0..n {
+            let mut r = Record {
+                cycle: k,
+                ..Record::default()
+            };
+            r.obs[102] = k as f32;
+            rec.record(&r);
+        }
+        assert_eq!(rec.finish().unwrap(), n);
+        let bytes = std::fs::read(&path).unwrap();
+        let mut starts = Vec::new();
+        let mut at = FILE_HEADER + serde_json::to_vec(&header()).unwrap().len();
+        while at < bytes.len() {
+            starts.push(at);
+            at = parse_block(&bytes, at).ok().expect("a clean log").end;
+        }
+        (dir, path, bytes, starts)
     }
 
     #[test]
@@ -448,39 +654,110 @@ mod tests {
 
     #[test]
     fn round_trip_and_truncation() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("log.bin");
-        let mut rec = Recorder::create(&path, &header()).unwrap();
-        for k in 0..120u64 {
-            let mut r = Record {
-                cycle: k,
-                ..Record::default()
-            };
-            r.obs[102] = k as f32;
-            rec.record(&r);
-        }
-        assert_eq!(rec.finish().unwrap(), 120);
+        let (_dir, path, bytes, _) = written(120);
         let log = read_log(&path).unwrap();
         assert_eq!(log.header, header());
         assert_eq!(log.records.len(), 120);
-        assert!(log.truncated.is_none());
+        assert!(log.truncated.is_none() && log.damage().is_none());
         assert_eq!(log.records[77].cycle, 77);
         assert_eq!(log.records[77].obs[102], 77.0);
         // Cut the file inside the last block: the complete blocks still read.
-        let bytes = std::fs::read(&path).unwrap();
-        std::fs::write(&path, &bytes[..bytes.len() - 10]).unwrap();
-        let log = read_log(&path).unwrap();
+        let log = parse_log(&bytes[..bytes.len() - 10], &path).unwrap();
         assert_eq!(log.records.len(), 100);
         assert!(log.truncated.unwrap().contains("cut short"));
-        // Flip a byte in the first block: nothing after it is trusted.
+        assert!(log.corrupt.is_empty());
+        assert!(parse_log(b"nonsense", &path).is_err());
+    }
+
+    #[test]
+    fn a_flipped_bit_in_a_block_loses_that_block_only() {
+        let (_dir, path, bytes, starts) = written(200);
+        assert_eq!(starts.len(), 4);
+        let first = starts[0];
+        let mut cases = 0;
+        // Every 211th byte from the first block on (headers, payloads, CRCs), bit k % 8.
+        for (k, pos) in (first..bytes.len()).step_by(211).enumerate() {
+            let mut bad = bytes.clone();
+            bad[pos] ^= 1 << (k % 8);
+            let log = parse_log(&bad, &path).unwrap();
+            let hit = starts.iter().rposition(|&s| s <= pos).unwrap();
+            let kept: Vec<u64> = log.records.iter().map(|r| r.cycle).collect();
+            let expected: Vec<u64> = (0..200).filter(|c| c / 50 != hit as u64).collect();
+            assert_eq!(kept, expected, "bit {} of byte {pos} (block {hit})", k % 8);
+            // One stretch skipped (or, for a longer length in the last block, a cut end).
+            assert_eq!(
+                log.corrupt.len() + usize::from(log.truncated.is_some()),
+                1,
+                "byte {pos}: {:?}",
+                log.damage()
+            );
+            assert!(log.damage().unwrap().contains("150 records intact"));
+            cases += 1;
+        }
+        assert!(cases > 900, "{cases}");
+    }
+
+    #[test]
+    fn a_flipped_bit_in_the_header_is_refused_not_read_as_another_joint() {
+        let (_dir, path, bytes, starts) = written(60);
+        for pos in 8..starts[0] {
+            for bit in 0..8 {
+                let mut bad = bytes.clone();
+                bad[pos] ^= 1 << bit;
+                assert!(
+                    parse_log(&bad, &path).is_err(),
+                    "bit {bit} of header byte {pos} read back"
+                );
+            }
+        }
         let mut bad = bytes.clone();
-        let first_block = 16 + serde_json::to_vec(&header()).unwrap().len();
-        bad[first_block + 40] ^= 0xff;
-        std::fs::write(&path, &bad).unwrap();
-        let log = read_log(&path).unwrap();
-        assert_eq!(log.records.len(), 0);
-        assert!(log.truncated.unwrap().contains("CRC"));
-        std::fs::write(&path, b"nonsense").unwrap();
-        assert!(read_log(&path).is_err());
+        let at = bytes.windows(7).position(|w| w == b"joint12").unwrap();
+        bad[at + 6] ^= 1; // "joint13": a second joint of that name
+        let e = parse_log(&bad, &path).unwrap_err().to_string();
+        assert!(e.contains("fails its CRC"), "{e}");
+    }
+
+    #[test]
+    fn a_bad_record_in_a_valid_block_is_skipped_and_counted() {
+        let (_dir, path, mut bytes, starts) = written(120);
+        // Record 3 of block 1: its cycle becomes a varint longer than a u64's, and the
+        // block's CRC is recomputed (the record is bad, the block is not).
+        let b = starts[1];
+        let payload = b + BLOCK_HEADER;
+        let mut p = payload;
+        for _ in 0..3 {
+            p += 2 + u16::from_le_bytes([bytes[p], bytes[p + 1]]) as usize;
+        }
+        for x in &mut bytes[p + 2..p + 2 + 11] {
+            *x = 0xff;
+        }
+        let len = u32_at(&bytes, b + 4) as usize;
+        let crc = block_crc(&bytes[b + 4..b + 12], &bytes[payload..payload + len]);
+        bytes[b + 12..b + 16].copy_from_slice(&crc.to_le_bytes());
+        let log = parse_log(&bytes, &path).unwrap();
+        assert_eq!(log.records.len(), 119);
+        assert_eq!(log.skipped_records, 1);
+        assert!(!log.records.iter().any(|r| r.cycle == 53));
+        assert!(log
+            .damage()
+            .unwrap()
+            .contains("119 records intact, 1 bad records skipped"));
+    }
+
+    #[test]
+    fn a_version_1_log_is_refused_with_a_reason() {
+        let (_dir, path, mut bytes, _) = written(10);
+        bytes[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let e = parse_log(&bytes, &path).unwrap_err().to_string();
+        assert!(e.contains("format version 1") && e.contains("reads version 2"), "{e}");
+    }
+
+    #[test]
+    fn a_header_with_the_wrong_joint_count_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut h = header();
+        h.joints.push("X5".into());
+        let e = Recorder::create(dir.path().join("l"), &h).unwrap_err().to_string();
+        assert!(e.contains("26 joints"), "{e}");
     }
 }
