@@ -402,6 +402,7 @@ pub fn load_str(text: &str, path: &Path) -> Result<RobotConfig, ConfigError> {
     let joints = v.joints(&raw.joints, &raw.buses, &buses);
     let imu = v.imu(&raw.imu);
     let feet = v.feet(&raw.foot_boards);
+    v.whole(&raw);
 
     let urdf_path = path.parent().unwrap_or(Path::new(".")).join(&raw.robot.urdf);
     let urdf = match urdf::parse_file(&urdf_path) {
@@ -471,6 +472,29 @@ pub fn load_str(text: &str, path: &Path) -> Result<RobotConfig, ConfigError> {
     })
 }
 
+/// Bytes the UM7 sends per sample with the broadcasts the host driver sets up
+/// (`marta_runtime::drivers::um7`): a batch of 4 registers (gyro x, y, z, time) and one of
+/// 4 (accel x, y, z, time), each 's' 'n' 'p' PT ADDR + 4 * 4 data + 2 checksum = 23 bytes,
+/// and the quaternion batch of 3 registers (ab, cd, time), 5 + 3 * 4 + 2 = 19 bytes.
+pub const UM7_SAMPLE_BYTES: u32 = 23 + 23 + 19;
+
+/// Bits per byte on a UART line: start, 8 data, stop.
+pub const UART_BITS_PER_BYTE: u32 = 10;
+
+/// Frame rate the host asks of a foot board (`FootCommand::SetRate`), Hz.
+pub const FOOT_BOARD_RATE_HZ: u32 = 200;
+
+/// Common UART rates a foot board's USB-serial link may run at, bit/s.
+const FOOT_BOARD_BAUDS: [u32; 11] = [
+    9_600, 19_200, 38_400, 57_600, 115_200, 230_400, 460_800, 921_600, 1_000_000, 2_000_000, 3_000_000,
+];
+
+/// Largest distance of the IMU from its link's origin, m (Marta is about 1 m tall).
+const IMU_MAX_OFFSET_M: f64 = 0.5;
+
+/// Largest distance of a pad from its link's origin on the sole, m (a foot is ~0.2 m long).
+const PAD_MAX_OFFSET_M: f64 = 0.2;
+
 struct Validator<'a> {
     file: String,
     text: &'a str,
@@ -511,12 +535,14 @@ impl Validator<'_> {
         }
     }
 
-    /// 1-based line number of `needle`, 0 if absent.
-    fn line_no(&self, needle: &str) -> usize {
+    /// 1-based line of the `k`-th (0-based) table header `[[name]]` or `[name]`, 0 if absent.
+    fn table_line(&self, header: &str, k: usize) -> usize {
         self.text
             .lines()
-            .position(|l| l.contains(needle) && !l.trim_start().starts_with('#'))
-            .map_or(0, |n| n + 1)
+            .enumerate()
+            .filter(|(_, l)| l.trim_start().starts_with(header))
+            .nth(k)
+            .map_or(0, |(n, _)| n + 1)
     }
 
     fn push(&mut self, location: String, message: String) {
@@ -528,7 +554,7 @@ impl Validator<'_> {
         raw.iter()
             .enumerate()
             .map(|(k, b)| {
-                let at = self.line_of(&format!("name = \"{}\"", b.name));
+                let at = self.line_after(&format!("name = \"{}\"", b.name), self.table_line("[[buses]]", k));
                 let what = format!("buses[{k}] \"{}\"", b.name);
                 if !seen.insert(b.name.clone()) {
                     self.push(at.clone(), format!("{what}: duplicate bus name"));
@@ -580,7 +606,8 @@ impl Validator<'_> {
         let mut ids: HashMap<(usize, u8), &str> = HashMap::new();
         let mut out = Vec::with_capacity(raw.len());
         for (k, j) in raw.iter().enumerate() {
-            let line = self.line_no(&format!("name = \"{}\"", j.name));
+            // The k-th [[joints]] table (a duplicate name is located at its own table).
+            let line = self.table_line("[[joints]]", k);
             let at = self.line_after(&format!("name = \"{}\"", j.name), line);
             let key_at = |v: &Self, key: &str| v.line_after(key, line.max(1));
             let what = format!("joint \"{}\" (joints[{k}])", j.name);
@@ -641,7 +668,16 @@ impl Validator<'_> {
                     );
                 }
             }
-            if j.min_deg >= j.max_deg {
+            if let Some((key, v)) = [
+                ("min_deg", j.min_deg),
+                ("max_deg", j.max_deg),
+                ("neutral_deg", j.neutral_deg),
+            ]
+            .into_iter()
+            .find(|(_, v)| !v.is_finite())
+            {
+                self.push(key_at(self, key), format!("{what}.{key}: {v} is not a finite angle"));
+            } else if j.min_deg >= j.max_deg {
                 self.push(
                     key_at(self, "min_deg"),
                     format!("{what}: min_deg {} >= max_deg {}", j.min_deg, j.max_deg),
@@ -740,6 +776,12 @@ impl Validator<'_> {
                     format!("{what}.gains.compliance_slope: must be > 0"),
                 );
             }
+            if let Some(ServoGains::Pid { p: 0, .. }) = gains {
+                self.push(
+                    key_at(self, "gains"),
+                    format!("{what}.gains.p: 0 leaves the servo limp (no position control); must be > 0"),
+                );
+            }
             let motor = bus_cfg.and_then(|b| {
                 let m = j.servo.motor_at(b.supply_voltage_v);
                 if m.is_none() {
@@ -775,16 +817,46 @@ impl Validator<'_> {
     }
 
     fn imu(&mut self, raw: &RawImu) -> ImuConfig {
+        // Every key of the [imu] table is located within it.
+        let section = self.table_line("[imu]", 0);
+        let key_at = |v: &Self, key: &str| v.line_after(key, section.max(1));
         if raw.model != "UM7" {
             self.push(
-                self.line_of("model ="),
+                key_at(self, "model ="),
                 format!("imu.model: \"{}\" is not supported (UM7)", raw.model),
             );
         }
+        if raw.port.trim().is_empty() {
+            self.push(key_at(self, "port ="), "imu.port: empty".into());
+        }
         if raw.rate_hz == 0 || raw.rate_hz > 255 {
             self.push(
-                self.line_of("rate_hz"),
+                key_at(self, "rate_hz"),
                 format!("imu.rate_hz: {} is outside the UM7's 1..=255 Hz", raw.rate_hz),
+            );
+        } else if u64::from(raw.rate_hz) * u64::from(UM7_SAMPLE_BYTES * UART_BITS_PER_BYTE) > u64::from(raw.baud) {
+            let bits = UM7_SAMPLE_BYTES * UART_BITS_PER_BYTE;
+            self.push(
+                key_at(self, "rate_hz"),
+                format!(
+                    "imu.rate_hz: {} Hz of {UM7_SAMPLE_BYTES}-byte samples ({bits} bits each) needs {} bit/s, more than imu.baud {} (at most {} Hz fit)",
+                    raw.rate_hz,
+                    raw.rate_hz * bits,
+                    raw.baud,
+                    raw.baud / bits
+                ),
+            );
+        }
+        if let Some(v) = raw.position_m.iter().find(|v| !(v.abs() <= IMU_MAX_OFFSET_M)) {
+            self.push(
+                key_at(self, "position_m"),
+                format!("imu.position_m: {v} m is not a finite offset within {IMU_MAX_OFFSET_M} m of the link"),
+            );
+        }
+        if let Some(v) = raw.mounting_rpy_deg.iter().find(|v| !(v.abs() <= 360.0)) {
+            self.push(
+                key_at(self, "mounting_rpy_deg"),
+                format!("imu.mounting_rpy_deg: {v} is not a finite angle within [-360, 360] deg"),
             );
         }
         // UM7 baud rates (CREG_COM_SETTINGS baud field).
@@ -793,7 +865,7 @@ impl Validator<'_> {
         ];
         if !UM7_BAUDS.contains(&raw.baud) {
             self.push(
-                self.line_of(&format!("baud = {}", fmt_toml_int(raw.baud))),
+                key_at(self, "baud ="),
                 format!("imu.baud: {} bit/s is not a UM7 rate {UM7_BAUDS:?}", raw.baud),
             );
         }
@@ -834,6 +906,44 @@ impl Validator<'_> {
                 );
                 continue;
             }
+            let table = self.table_line("[[foot_boards]]", k);
+            let key_at = |v: &Self, key: &str| v.line_after(key, table.max(1));
+            if b.port.trim().is_empty() {
+                self.push(
+                    key_at(self, "port ="),
+                    format!("foot_boards[{k}] ({}).port: empty", b.side),
+                );
+            }
+            if !FOOT_BOARD_BAUDS.contains(&b.baud) {
+                self.push(
+                    key_at(self, "baud ="),
+                    format!(
+                        "foot_boards[{k}] ({}).baud: {} bit/s is not one of {FOOT_BOARD_BAUDS:?}",
+                        b.side, b.baud
+                    ),
+                );
+            } else if FOOT_BOARD_RATE_HZ * crate::foot_board::FRAME_WIRE_MAX as u32 * UART_BITS_PER_BYTE > b.baud {
+                self.push(
+                    key_at(self, "baud ="),
+                    format!(
+                        "foot_boards[{k}] ({}).baud: {} bit/s does not carry {FOOT_BOARD_RATE_HZ} frames/s of up to {} bytes",
+                        b.side,
+                        b.baud,
+                        crate::foot_board::FRAME_WIRE_MAX
+                    ),
+                );
+            }
+            for s in &b.sensors {
+                if let Some(v) = s.position_m.iter().find(|v| !(v.abs() <= PAD_MAX_OFFSET_M)) {
+                    self.push(
+                        key_at(self, &format!("name = \"{}\"", s.name)),
+                        format!(
+                            "foot_boards[{k}] ({}) pad \"{}\".position_m: {v} m is not a finite offset within {PAD_MAX_OFFSET_M} m of its link",
+                            b.side, s.name
+                        ),
+                    );
+                }
+            }
             let board = FootBoardConfig {
                 side,
                 port: b.port.clone(),
@@ -863,19 +973,52 @@ impl Validator<'_> {
     }
 }
 
-fn bus_names(buses: &[RawBus]) -> String {
-    buses.iter().map(|b| b.name.as_str()).collect::<Vec<_>>().join(", ")
+impl Validator<'_> {
+    /// Checks across tables: fall links given, every bus used, one device per port.
+    fn whole(&mut self, raw: &RawFile) {
+        if raw.robot.fall_links.is_empty() {
+            self.push(
+                self.line_of("fall_links"),
+                "robot.fall_links: empty (nothing would detect a fall)".into(),
+            );
+        }
+        for (k, b) in raw.buses.iter().enumerate() {
+            if !raw.joints.iter().any(|j| j.bus == b.name) {
+                self.push(
+                    self.line_after(&format!("name = \"{}\"", b.name), self.table_line("[[buses]]", k)),
+                    format!("buses[{k}] \"{}\": no joint is on this bus", b.name),
+                );
+            }
+        }
+        // Every serial port is one device's: (what, port, where).
+        let mut ports: Vec<(String, &str, String)> = Vec::new();
+        for (k, b) in raw.buses.iter().enumerate() {
+            let at = self.line_after("port =", self.table_line("[[buses]]", k).max(1));
+            ports.push((format!("bus \"{}\"", b.name), b.port.as_str(), at));
+        }
+        ports.push((
+            "the IMU".into(),
+            raw.imu.port.as_str(),
+            self.line_after("port =", self.table_line("[imu]", 0).max(1)),
+        ));
+        for (k, f) in raw.foot_boards.iter().enumerate() {
+            let at = self.line_after("port =", self.table_line("[[foot_boards]]", k).max(1));
+            ports.push((format!("the {} foot board", f.side), f.port.as_str(), at));
+        }
+        for (i, (what, port, at)) in ports.iter().enumerate() {
+            if port.trim().is_empty() {
+                continue;
+            }
+            if let Some((first, _, _)) = ports[..i].iter().find(|(_, p, _)| p == port) {
+                self.problems.push(Problem {
+                    location: at.clone(),
+                    message: format!("{what}: port \"{port}\" is already {first}'s (one device per serial port)"),
+                });
+            }
+        }
+    }
 }
 
-/// An integer written as in the shipped file (`115_200`), for locating it.
-fn fmt_toml_int(v: u32) -> String {
-    let s = v.to_string();
-    let mut out = String::new();
-    for (k, c) in s.chars().enumerate() {
-        if k > 0 && (s.len() - k).is_multiple_of(3) {
-            out.push('_');
-        }
-        out.push(c);
-    }
-    out
+fn bus_names(buses: &[RawBus]) -> String {
+    buses.iter().map(|b| b.name.as_str()).collect::<Vec<_>>().join(", ")
 }

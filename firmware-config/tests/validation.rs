@@ -66,7 +66,7 @@ fn shipped_config_loads_and_matches_the_urdf() {
 #[test]
 fn fingerprint_changes_with_any_edit() {
     let a = load(default_config_path()).unwrap().fingerprint();
-    let (b, _d) = load_text(&shipped().replace("rate_hz = 200", "rate_hz = 100"));
+    let (b, _d) = load_text(&shipped().replace("rate_hz = 150", "rate_hz = 100"));
     assert_ne!(a, b.unwrap().fingerprint());
 }
 
@@ -162,6 +162,66 @@ fn cases() -> Vec<Case> {
             expect: &["24 [[joints]] given, Marta has 25"],
         },
         Case {
+            name: "infinite IMU mounting",
+            text: s.replace("mounting_rpy_deg = [0.0, 0.0, 0.0]", "mounting_rpy_deg = [inf, 0.0, 0.0]"),
+            expect: &["imu.mounting_rpy_deg: inf is not a finite angle"],
+        },
+        Case {
+            name: "NaN IMU position",
+            text: s.replace("position_m = [0.0, 0.0, 0.10]", "position_m = [nan, 0.0, 0.10]"),
+            expect: &["imu.position_m: NaN m is not a finite offset"],
+        },
+        Case {
+            name: "NaN pad position",
+            text: s.replacen("position_m = [-0.040, -0.028]", "position_m = [nan, -0.028]", 1),
+            expect: &["foot_boards[0] (left) pad \"heel_inner\".position_m: NaN m"],
+        },
+        Case {
+            name: "foot board at 0 baud",
+            text: edit_after(&s, "side = \"left\"", "baud = 921_600", "baud = 0"),
+            expect: &["foot_boards[0] (left).baud: 0 bit/s is not one of"],
+        },
+        Case {
+            name: "empty IMU port",
+            text: edit_after(&s, "[imu]", "port = \"/dev/ttyUSB3\"", "port = \"\""),
+            expect: &["imu.port: empty"],
+        },
+        Case {
+            name: "two buses on one port",
+            text: edit_after(&s, "name = \"right_leg\"", "/dev/ttyUSB1", "/dev/ttyUSB0"),
+            expect: &["bus \"right_leg\": port \"/dev/ttyUSB0\" is already bus \"left_leg\"'s"],
+        },
+        Case {
+            name: "a bus with no joints",
+            text: edit_after(
+                &s,
+                "supply_voltage_v = 12.0",
+                "\n",
+                "\n\n[[buses]]\nname = \"spare\"\nport = \"/dev/ttyUSB9\"\nbaud = 1_000_000\nprotocol = 1.0\nsupply_voltage_v = 14.8\n",
+            ),
+            expect: &["buses[3] \"spare\": no joint is on this bus"],
+        },
+        Case {
+            name: "MX-64 P gain 0",
+            text: edit_after(&s, "name = \"LeftKneePitch\"", "gains = { p = 64", "gains = { p = 0"),
+            expect: &["joint \"LeftKneePitch\" (joints[3]).gains.p: 0 leaves the servo limp"],
+        },
+        Case {
+            name: "no fall links",
+            text: s.replace("fall_links = [\"torso\", \"head\", \"pelvis\"]", "fall_links = []"),
+            expect: &["robot.fall_links: empty"],
+        },
+        Case {
+            name: "UM7 rate that does not fit its baud",
+            text: s.replace("rate_hz = 150", "rate_hz = 200"),
+            expect: &["imu.rate_hz: 200 Hz of 65-byte samples (650 bits each) needs 130000 bit/s, more than imu.baud 115200 (at most 177 Hz fit)"],
+        },
+        Case {
+            name: "NaN joint limit",
+            text: edit_after(&s, "name = \"LeftKneePitch\"", "min_deg = -87.68", "min_deg = nan"),
+            expect: &["joint \"LeftKneePitch\" (joints[3]).min_deg: NaN is not a finite angle"],
+        },
+        Case {
             name: "missing link",
             text: s.replace("link = \"torso\"", "link = \"chest\""),
             expect: &["imu.link: link \"chest\" is not in the URDF"],
@@ -242,4 +302,46 @@ fn the_committed_urdf_is_what_the_generator_makes() {
         String::from_utf8_lossy(&out.stdout) == committed,
         "firmware-config/urdf/marta.urdf is stale: run python3 firmware-config/urdf/gen_urdf.py > firmware-config/urdf/marta.urdf"
     );
+}
+
+/// The 1-based line of the first `needle` after `anchor` in `text`.
+fn line_after(text: &str, anchor: &str, needle: &str) -> usize {
+    let start = text.find(anchor).unwrap();
+    let off = start + text[start..].find(needle).unwrap();
+    text[..off].lines().count() + usize::from(text[..off].ends_with('\n'))
+}
+
+#[test]
+fn problems_point_at_their_own_line() {
+    let s = shipped();
+    // imu.baud equal to the buses' text: located in [imu], not at the left_leg bus.
+    let bad_baud = edit_after(&s, "[imu]", "baud = 115_200", "baud = 1_000_000");
+    // A duplicate joint name: located at the second joint, not the first.
+    let dup = edit_after(
+        &s,
+        "name = \"LeftPelvisRoll\"",
+        "name = \"LeftPelvisRoll\"",
+        "name = \"LeftLegYaw\"",
+    );
+    for (text, what, anchor, needle) in [
+        (&bad_baud, "imu.baud", "[imu]", "baud = 1_000_000"),
+        (&dup, "duplicate joint name", "name = \"LeftPelvisPitch\"", "\n"),
+    ] {
+        let (res, _d) = load_text(text);
+        let err = res.unwrap_err();
+        let p = err
+            .problems()
+            .iter()
+            .find(|p| p.message.contains(what))
+            .unwrap_or_else(|| panic!("no {what} problem: {err}"));
+        let line: usize = p.location.rsplit(':').next().unwrap().parse().unwrap();
+        let want = if what == "imu.baud" {
+            line_after(text, anchor, needle)
+        } else {
+            // The renamed joint's name line: the one before its [[joints]] successor's.
+            let second = text.match_indices("name = \"LeftLegYaw\"").nth(1).unwrap().0;
+            text[..second].lines().count() + 1
+        };
+        assert_eq!(line, want, "{what}: {p}");
+    }
 }

@@ -36,7 +36,7 @@ use crate::boundary::FootFrame;
 use crate::drivers::{BusName, DriverCause, DriverError};
 
 /// Frame rate asked for by default, Hz.
-pub const DEFAULT_RATE_HZ: u16 = 200;
+pub const DEFAULT_RATE_HZ: u16 = marta_config::config::FOOT_BOARD_RATE_HZ as u16;
 
 /// Newtons per ADC count of the default calibration: 0.01 N per count, no offset, so the
 /// 16-bit range covers 655 N per pad (a FlexiForce A201 is rated to 445 N). An estimate:

@@ -33,7 +33,7 @@ use crate::boundary::ImuFrame;
 use crate::um7::{self, reg, Parser, RateField, Readings, MAX_PACKET_LEN};
 
 /// Bytes per sample of the broadcasts this driver sets up (see the module doc).
-pub const SAMPLE_BYTES: usize = 23 + 23 + 19;
+pub const SAMPLE_BYTES: usize = marta_config::config::UM7_SAMPLE_BYTES as usize;
 
 /// How long [`Um7Reader::start`] waits for the acknowledgement of its configuration.
 pub const CONFIG_TIMEOUT: Duration = Duration::from_millis(500);
