@@ -29,6 +29,13 @@ use super::MotionError;
 /// Format tag of the JSON file.
 pub const FORMAT: &str = "marta-reference-motion/1";
 
+/// Longest reference, s (one kick lasts a few seconds; an episode at most 20 s).
+pub const MAX_DURATION_S: f64 = 60.0;
+
+/// How far outside a joint's limits a reference angle may be, rad (the retargeter clamps
+/// to the limits exactly; this only absorbs rounding).
+pub const LIMIT_TOLERANCE_RAD: f64 = 1e-9;
+
 /// Which retargeting the policy imitates (thesis 4.5.2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(into = "u8", try_from = "u8")]
@@ -112,6 +119,35 @@ pub struct ReferenceFrame {
     pub com: Point3<f64>,
 }
 
+/// Largest coordinate of a position in a reference, m (the robot kicks within metres of
+/// the origin).
+pub const MAX_POSITION_M: f64 = 100.0;
+
+impl ReferenceFrame {
+    /// The first field that is not finite (or a position beyond [`MAX_POSITION_M`]).
+    fn non_finite(&self) -> Option<&'static str> {
+        let pos_ok = |v: &[f64]| v.iter().all(|x| x.abs() <= MAX_POSITION_M);
+        let r = self.root.rotation;
+        if !self.t_s.is_finite() {
+            Some("t_s is not finite")
+        } else if !self.q.iter().all(|q| q.is_finite()) {
+            Some("q_rad is not finite")
+        } else if !pos_ok(self.root.translation.vector.as_slice()) {
+            Some("root_pos_m is not finite or beyond 100 m")
+        } else if ![r.w, r.i, r.j, r.k].iter().all(|x| x.is_finite()) {
+            Some("root_quat_wxyz is not finite")
+        } else if !self.points.iter().all(|p| pos_ok(p.coords.as_slice())) {
+            Some("points_m is not finite or beyond 100 m")
+        } else if !self.robot_points.iter().all(|p| pos_ok(p.coords.as_slice())) {
+            Some("robot_points_m is not finite or beyond 100 m")
+        } else if !pos_ok(self.com.coords.as_slice()) {
+            Some("com_m is not finite or beyond 100 m")
+        } else {
+            None
+        }
+    }
+}
+
 /// Finite-difference velocities of a frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Rates {
@@ -173,7 +209,9 @@ pub struct ReferenceMeta {
     pub joint_names: Vec<String>,
     /// Which key points were data (the rest estimated).
     pub measured: [bool; KEYPOINT_COUNT],
-    /// FNV-1a hash of the `marta.toml` it was made for (informative).
+    /// [`marta_runtime::contract::robot_hash`] of the robot it was made for (joint names,
+    /// servo models, limits, gains, neutral pose; FNV-1a 64, hex): a reference for
+    /// another robot is refused by [`ReferenceMotion::check_robot`].
     pub robot_config_fnv1a64: String,
     /// The retargeting record.
     pub retarget: RetargetInfo,
@@ -214,6 +252,24 @@ impl ReferenceMotion {
             return Err(bad(format!(
                 "frame times are not strictly increasing at frame {}",
                 i + 1
+            )));
+        }
+        if let Some((i, what)) = frames
+            .iter()
+            .enumerate()
+            .find_map(|(i, f)| f.non_finite().map(|w| (i, w)))
+        {
+            return Err(bad(format!("frame {i}: {what}")));
+        }
+        let d = frames[frames.len() - 1].t_s;
+        if !(d <= MAX_DURATION_S) {
+            let d = if d.abs() < 1e9 {
+                format!("{d}")
+            } else {
+                format!("{d:e}")
+            };
+            return Err(bad(format!(
+                "the last frame is at {d} s; a reference lasts at most {MAX_DURATION_S} s"
             )));
         }
         if meta.joint_names.len() != JOINT_COUNT {
@@ -340,7 +396,9 @@ impl ReferenceMotion {
         }
     }
 
-    /// Refuse a reference made for another joint order, naming the first difference.
+    /// Refuse a reference made for another robot: another joint order (naming the first
+    /// difference), an angle outside a joint's limits (naming the frame and joint), or
+    /// another robot hash.
     pub fn check_robot(&self, cfg: &RobotConfig) -> Result<(), MotionError> {
         let m = &self.meta;
         for (i, (mine, theirs)) in m.joint_names.iter().zip(cfg.joint_names()).enumerate() {
@@ -358,6 +416,30 @@ impl ReferenceMotion {
                     "{} joints in the reference, {} in marta.toml",
                     m.joint_names.len(),
                     cfg.joints.len()
+                ),
+            });
+        }
+        for (i, f) in self.frames.iter().enumerate() {
+            for (j, (q, joint)) in f.q.iter().zip(&cfg.joints).enumerate() {
+                // Written so that NaN fails (from_json refuses it before this).
+                if !(*q >= joint.min_rad - LIMIT_TOLERANCE_RAD && *q <= joint.max_rad + LIMIT_TOLERANCE_RAD) {
+                    return Err(MotionError::Mismatch {
+                        clip: m.clip_id.clone(),
+                        message: format!(
+                            "frame {i} (t = {} s): joint {j} \"{}\" at {q} rad is outside its limits [{}, {}] rad",
+                            f.t_s, joint.name, joint.min_rad, joint.max_rad
+                        ),
+                    });
+                }
+            }
+        }
+        let hash = marta_runtime::contract::robot_hash(cfg);
+        if m.robot_config_fnv1a64 != hash {
+            return Err(MotionError::Mismatch {
+                clip: m.clip_id.clone(),
+                message: format!(
+                    "made for robot hash {}, this marta.toml has {hash} (joints, servos, limits, gains or neutral pose differ: retarget it again)",
+                    m.robot_config_fnv1a64
                 ),
             });
         }
@@ -622,5 +704,63 @@ mod tests {
         let text = v.to_string();
         let e = ReferenceMotion::from_json(&text, "r.json").unwrap_err().to_string();
         assert!(e.contains("r.json: frame 0") && e.contains("24 joint angles"), "{e}");
+    }
+
+    #[test]
+    fn a_reference_lasting_1e300_s_is_refused() {
+        let mut v: serde_json::Value = serde_json::from_str(&toy().to_json()).unwrap();
+        v["frames"][2]["t_s"] = serde_json::json!(1e300);
+        let e = ReferenceMotion::from_json(&v.to_string(), "r.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("1e300 s") && e.contains("at most 60 s"), "{e}");
+        let mut v: serde_json::Value = serde_json::from_str(&toy().to_json()).unwrap();
+        v["frames"][1]["com_m"][2] = serde_json::json!(1e300);
+        let e = ReferenceMotion::from_json(&v.to_string(), "r.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("frame 1: com_m"), "{e}");
+    }
+
+    fn shipped() -> (RobotConfig, serde_json::Value) {
+        let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/motion/kick_ref.json");
+        let v = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        (cfg, v)
+    }
+
+    #[test]
+    fn the_shipped_reference_fits_the_shipped_robot() {
+        let (cfg, v) = shipped();
+        ReferenceMotion::from_json(&v.to_string(), "kick_ref.json")
+            .unwrap()
+            .check_robot(&cfg)
+            .unwrap();
+    }
+
+    #[test]
+    fn angles_outside_the_limits_and_another_robot_hash_are_refused() {
+        let (cfg, v) = shipped();
+        let check = |v: &serde_json::Value| {
+            ReferenceMotion::from_json(&v.to_string(), "kick_ref.json")
+                .unwrap()
+                .check_robot(&cfg)
+                .unwrap_err()
+                .to_string()
+        };
+        let mut huge = v.clone();
+        huge["frames"][5]["q_rad"][3] = serde_json::json!(1e300);
+        let e = check(&huge);
+        assert!(
+            e.contains("frame 5") && e.contains(&format!("joint 3 \"{}\"", cfg.joints[3].name)),
+            "{e}"
+        );
+        let mut over = v.clone();
+        over["frames"][0]["q_rad"][7] = serde_json::json!(cfg.joints[7].max_rad + 1e-3);
+        assert!(check(&over).contains("outside its limits"));
+        let mut other = v.clone();
+        other["robot_config_fnv1a64"] = serde_json::json!("0123456789abcdef");
+        let e = check(&other);
+        assert!(e.contains("robot hash 0123456789abcdef"), "{e}");
     }
 }
