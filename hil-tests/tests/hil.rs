@@ -319,7 +319,7 @@ fn every_injected_fault_is_detected_and_named() {
     ];
     for (spec, bus, id, kinds, check) in cases {
         let j = joint(bus, id);
-        devices.faults().inject(spec.parse().unwrap());
+        devices.faults().inject(spec.parse().unwrap()).unwrap();
         let frame = run(&mut robot, 8, neutral);
         let e = robot
             .last_error(j)
@@ -360,7 +360,7 @@ fn every_injected_fault_is_detected_and_named() {
         ("silent:left_foot", |f| f.feet[0].status.stale),
     ] {
         // Stale after 200 ms without a sample (`driver_options`).
-        devices.faults().inject(spec.parse().unwrap());
+        devices.faults().inject(spec.parse().unwrap()).unwrap();
         let frame = run(&mut robot, 40, neutral);
         assert!(check(&frame), "{spec}: not detected");
         devices.faults().clear();
@@ -368,7 +368,10 @@ fn every_injected_fault_is_detected_and_named() {
         assert!(!check(&frame), "{spec}: not recovered");
     }
     let before = run(&mut robot, 1, neutral).feet[1].status.comm_errors;
-    devices.faults().inject("corrupt:right_foot:1".parse().unwrap());
+    devices
+        .faults()
+        .inject("corrupt:right_foot:1".parse().unwrap())
+        .unwrap();
     let frame = run(&mut robot, 10, neutral);
     assert!(frame.feet[1].status.comm_errors > before, "corrupt foot frames counted");
     assert!(robot.foot_error(1).is_some_and(|e| e.contains("bad frame")));
@@ -395,8 +398,11 @@ fn protocol_2_bus_scan_provision_cycles_and_faults() {
     let e = (f64::from(frame.joints.position_rad[knee]) - cfg.joints[knee].neutral_rad).abs();
     assert!(e < 0.1, "left knee holds its goal: {e} rad off");
     let devices = t.devices().unwrap();
-    devices.faults().inject("hw-error:left_leg:13:0x04".parse().unwrap());
-    devices.faults().inject("silent:right_leg:24".parse().unwrap());
+    devices
+        .faults()
+        .inject("hw-error:left_leg:13:0x04".parse().unwrap())
+        .unwrap();
+    devices.faults().inject("silent:right_leg:24".parse().unwrap()).unwrap();
     let frame = run(&mut robot, 8, neutral);
     let j13 = cfg.joint_index("LeftPelvisPitch").unwrap();
     let j24 = cfg.joint_index("RightKneePitch").unwrap();
@@ -433,7 +439,7 @@ fn enable_false_reaches_every_servo_and_names_the_ones_it_cannot() {
     let (mut robot, neutral) = start(&cfg);
     run(&mut robot, 5, neutral);
     let devices = t.devices().unwrap();
-    devices.faults().inject("silent:right_leg:25".parse().unwrap());
+    devices.faults().inject("silent:right_leg:25".parse().unwrap()).unwrap();
     let failures = robot.shutdown();
     assert_eq!(failures.len(), 1, "{failures:?}");
     assert_eq!((&*failures[0].bus, failures[0].servo), ("right_leg", Some(25)));

@@ -151,11 +151,28 @@ fn protocol_2_control_table_rules() {
     let e = bus.sync_read(132, 4, &[99, 13], &mut out, &mut alerts).unwrap_err();
     assert_eq!((e.servo, e.kind()), (99, ErrorKind::Timeout));
     // Injected hardware error: the alert bit in every status, the bits in address 70.
-    d.faults().inject("hw-error:left_leg:14:0x04".parse().unwrap());
+    d.faults().inject("hw-error:left_leg:14:0x04".parse().unwrap()).unwrap();
     let r = bus.read_u32(14, 132).unwrap();
     assert!(r.alert);
     assert_eq!(bus.read_u8(14, 70).unwrap().data, 0x04);
     d.faults().clear();
     assert!(!bus.read_u32(14, 132).unwrap().alert);
     d.stop();
+}
+
+#[test]
+fn a_truncated_packet_does_not_deafen_the_bus() {
+    use std::io::Write;
+    let d = devices(&[]);
+    let mut p = port(&d, "left_leg");
+    // A packet to servo 11 cut after its ID: the next byte would be read as its length.
+    p.write_all(&[0xFF, 0xFF, 0x0B]).unwrap();
+    p.flush().unwrap();
+    // Longer than the servo's idle timeout (1 ms at 1 Mbps), shorter than a host's retry.
+    std::thread::sleep(Duration::from_millis(30));
+    let mut bus = v1::Bus::with_config(p, 1_000_000, fast());
+    for k in 0..5 {
+        bus.ping(11)
+            .unwrap_or_else(|e| panic!("ping {k} after the truncated packet: {e}"));
+    }
 }

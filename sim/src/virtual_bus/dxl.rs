@@ -32,6 +32,12 @@
 //! Alarms (injected, or a stuck joint's overload) are reported in every status and,
 //! where the Shutdown register selects them, turn the torque off.
 //!
+//! Resynchronisation: a packet whose bytes stop coming (a host that died mid-write, a
+//! truncated `FF FF 01`) is dropped when the line has been idle for
+//! [`packet_idle_timeout`], as a real servo's firmware drops a half-received packet;
+//! without it the parser would take the next instructions' bytes as the rest of the
+//! broken one (about 42 pings for a length byte read as 0xFF).
+//!
 //! Deviation: a 1.0 RESET on a real servo sets its ID to 1; here it keeps its ID, so a
 //! test cannot put two servos on one ID by accident.
 
@@ -384,6 +390,14 @@ impl std::fmt::Debug for VirtualBus {
     }
 }
 
+/// How long the line may be idle inside a packet before the partial packet is dropped:
+/// 50 byte times at the bus's baud (a host writes a packet in one go: its bytes follow
+/// each other with no gap), and at least 1 ms (the OS's scheduling of the pty reads).
+pub fn packet_idle_timeout(baud: u32) -> Duration {
+    let byte = Duration::from_secs_f64(10.0 / f64::from(baud.max(1)));
+    (byte * 50).max(Duration::from_millis(1))
+}
+
 /// Sleep until `t`: the OS sleep to within 300 us, then yield until it is reached (the
 /// timer slack of a normal thread is 50 us, too coarse for byte times of 10 us).
 pub fn sleep_until(t: Instant) {
@@ -435,6 +449,8 @@ impl VirtualBus {
         let mut buf = [0u8; 512];
         let mut p1 = v1::InstructionParser::new();
         let mut p2 = v2::InstructionParser::new();
+        let idle = packet_idle_timeout(self.baud);
+        let mut last_byte: Option<Instant> = None;
         while !quit.load(Ordering::Relaxed) {
             let n = match self.master.read(&mut buf) {
                 Ok(0) => continue,
@@ -447,6 +463,12 @@ impl VirtualBus {
                 }
             };
             let arrived = Instant::now();
+            // A gap on the line ends whatever packet was being received.
+            if last_byte.is_some_and(|t| arrived.duration_since(t) > idle) {
+                p1.clear();
+                p2.clear();
+            }
+            last_byte = Some(arrived);
             let mut input = &buf[..n];
             loop {
                 // Copy the packet out of the parser (the handlers need `&mut self`).
@@ -807,6 +829,22 @@ impl VirtualBus {
         }
         if self.wire_time {
             self.wire_free = t;
+        }
+    }
+}
+
+#[cfg(test)]
+mod idle_tests {
+    use super::packet_idle_timeout;
+    use std::time::Duration;
+
+    #[test]
+    fn the_idle_timeout_is_50_byte_times_and_at_least_1_ms() {
+        assert_eq!(packet_idle_timeout(1_000_000), Duration::from_millis(1));
+        // 50 bytes of 10 bits: 8.68 ms at 57 600 bit/s, 52.1 ms at 9600 (to the ns).
+        for (baud, ns) in [(57_600u32, 8_680_555u128), (9_600, 52_083_333)] {
+            let got = packet_idle_timeout(baud).as_nanos();
+            assert!(got.abs_diff(ns) <= 50, "{baud}: {got} ns");
         }
     }
 }

@@ -12,12 +12,17 @@
 //! | `corrupt:imu[:P]`, ...                | one byte of each packet/frame is flipped (probability P)      |
 //!
 //! `ID` may be `*` (every servo of the bus) for `drop`, `corrupt` and `delay`.
+//!
+//! A fault must name something the robot has: [`Faults::inject`] refuses a bus, servo ID
+//! or sensor board that is not in the robot's configuration, listing the valid ones (a
+//! typo would otherwise inject nothing, and a test of it would test nothing).
 
 use std::fmt;
 use std::str::FromStr;
 use std::sync::Mutex;
 use std::time::Duration;
 
+use marta_config::config::RobotConfig;
 use rand::Rng;
 
 /// Which servos of a bus a fault applies to.
@@ -235,6 +240,84 @@ impl fmt::Display for Fault {
     }
 }
 
+/// A fault that names a bus, servo or sensor board the robot does not have.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("fault \"{fault}\": {why}")]
+pub struct FaultTargetError {
+    /// The fault, as a spec.
+    pub fault: String,
+    /// What it names that does not exist, and what does.
+    pub why: String,
+}
+
+/// What faults can name: the buses with their servo IDs, and the sensor boards.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FaultTargets {
+    buses: Vec<(String, Vec<u8>)>,
+    devices: Vec<&'static str>,
+}
+
+impl FaultTargets {
+    /// Every bus, servo ID and sensor board of `cfg`.
+    pub fn of(cfg: &RobotConfig) -> Self {
+        let buses = cfg
+            .buses
+            .iter()
+            .enumerate()
+            .map(|(b, bus)| {
+                let mut ids: Vec<u8> = cfg.joints.iter().filter(|j| j.bus == b).map(|j| j.id).collect();
+                ids.sort_unstable();
+                (bus.name.clone(), ids)
+            })
+            .collect();
+        FaultTargets {
+            buses,
+            devices: vec!["imu", "left_foot", "right_foot"],
+        }
+    }
+
+    /// Refuse a fault that names nothing of this robot.
+    pub fn check(&self, fault: &Fault) -> Result<(), FaultTargetError> {
+        let err = |why: String| FaultTargetError {
+            fault: fault.to_string(),
+            why,
+        };
+        let (bus, target) = match fault {
+            Fault::Silent { bus, id } | Fault::HwError { bus, id, .. } | Fault::Stuck { bus, id } => {
+                (bus, Target::Id(*id))
+            }
+            Fault::Drop { bus, target, .. } | Fault::Corrupt { bus, target, .. } | Fault::Delay { bus, target, .. } => {
+                (bus, *target)
+            }
+            Fault::DeviceSilent { device } | Fault::DeviceCorrupt { device, .. } => {
+                return if self.devices.contains(&device.as_str()) {
+                    Ok(())
+                } else {
+                    Err(err(format!(
+                        "no sensor board \"{device}\" (boards: {})",
+                        self.devices.join(", ")
+                    )))
+                };
+            }
+        };
+        let Some((_, ids)) = self.buses.iter().find(|(name, _)| name == bus) else {
+            let names: Vec<&str> = self.buses.iter().map(|(n, _)| n.as_str()).collect();
+            return Err(err(format!(
+                "no bus \"{bus}\" (buses: {}; sensor boards: {})",
+                names.join(", "),
+                self.devices.join(", ")
+            )));
+        };
+        match target {
+            Target::Id(id) if !ids.contains(&id) => {
+                let list: Vec<String> = ids.iter().map(u8::to_string).collect();
+                Err(err(format!("no servo ID {id} on bus {bus} (IDs: {})", list.join(", "))))
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
 /// What happens to one answer on its way out.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Mangle {
@@ -247,15 +330,26 @@ pub struct Mangle {
 }
 
 /// The faults in force, shared by every virtual device (cheap to query: one lock).
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct Faults {
+    targets: FaultTargets,
     list: Mutex<Vec<Fault>>,
 }
 
 impl Faults {
-    /// Add a fault.
-    pub fn inject(&self, fault: Fault) {
+    /// No faults yet, on a robot with these buses, servos and boards.
+    pub fn new(targets: FaultTargets) -> Self {
+        Faults {
+            targets,
+            list: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Add a fault; one that names a bus, servo or board the robot lacks is refused.
+    pub fn inject(&self, fault: Fault) -> Result<(), FaultTargetError> {
+        self.targets.check(&fault)?;
         self.lock().push(fault);
+        Ok(())
     }
 
     /// Remove every fault.
@@ -381,12 +475,41 @@ mod tests {
         assert!("melt:left_leg:13".parse::<Fault>().is_err());
     }
 
+    fn shipped() -> Faults {
+        let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+        Faults::new(FaultTargets::of(&cfg))
+    }
+
+    #[test]
+    fn a_fault_that_names_nothing_is_refused_with_what_exists() {
+        let f = shipped();
+        let e = f
+            .inject("silent:left_legg:13".parse().unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("no bus \"left_legg\"") && e.contains("left_leg, right_leg") && e.contains("imu"),
+            "{e}"
+        );
+        let e = f.inject("silent:left_leg:99".parse().unwrap()).unwrap_err().to_string();
+        assert!(e.contains("no servo ID 99 on bus left_leg (IDs: 11, 12"), "{e}");
+        let e = f
+            .inject("delay:right_leg:13:5".parse().unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no servo ID 13 on bus right_leg"), "{e}");
+        assert!(f.list().is_empty());
+        f.inject("drop:left_leg:*:0.5".parse().unwrap()).unwrap();
+        f.inject("silent:imu".parse().unwrap()).unwrap();
+        assert_eq!(f.list().len(), 2);
+    }
+
     #[test]
     fn queries() {
-        let f = Faults::default();
-        f.inject("silent:left_leg:13".parse().unwrap());
-        f.inject("hw-error:left_leg:14:0x04".parse().unwrap());
-        f.inject("hw-error:left_leg:14:0x20".parse().unwrap());
+        let f = shipped();
+        f.inject("silent:left_leg:13".parse().unwrap()).unwrap();
+        f.inject("hw-error:left_leg:14:0x04".parse().unwrap()).unwrap();
+        f.inject("hw-error:left_leg:14:0x20".parse().unwrap()).unwrap();
         assert!(f.silent("left_leg", 13) && !f.silent("right_leg", 13));
         assert_eq!(f.hw_bits("left_leg", 14), 0x24);
         f.clear();

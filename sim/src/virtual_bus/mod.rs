@@ -49,7 +49,7 @@ pub mod um7;
 pub mod world;
 
 pub use dxl::BusStats;
-pub use fault::{Fault, Faults};
+pub use fault::{Fault, FaultTargetError, FaultTargets, Faults};
 pub use world::Snapshot;
 
 /// Settings of the virtual devices.
@@ -104,6 +104,9 @@ pub enum VirtualError {
     /// A thread could not be started.
     #[error("cannot start a device thread: {0}")]
     Thread(std::io::Error),
+    /// A fault names a bus, servo or board the robot does not have.
+    #[error(transparent)]
+    Fault(#[from] FaultTargetError),
 }
 
 /// A pty pair: the device's end (master) and the path the host opens. The slave end is
@@ -152,9 +155,9 @@ impl VirtualRobot {
     /// protocols; see [`with_protocol`] to make a bus 2.0).
     pub fn start(cfg: Arc<RobotConfig>, options: VirtualOptions) -> Result<Self, VirtualError> {
         let world = world::World::start(cfg.clone(), options.sim.clone(), options.hold_until_torque_on)?;
-        let faults = Arc::new(Faults::default());
+        let faults = Arc::new(Faults::new(FaultTargets::of(&cfg)));
         for f in &options.faults {
-            faults.inject(f.clone());
+            faults.inject(f.clone())?;
         }
         let quit = Arc::new(AtomicBool::new(false));
         let snap = world.shared().snapshot();
