@@ -38,11 +38,12 @@ pub struct BenchBusArgs {
     /// The robot configuration.
     #[arg(long, default_value_os_t = marta_config::default_config_path())]
     config: PathBuf,
-    /// Control cycles to measure (after 100 of warm-up).
-    #[arg(long, default_value_t = 2000)]
+    /// Control cycles to measure (after 100 of warm-up), in [1, 1000000].
+    #[arg(long, default_value_t = 2000, allow_hyphen_values = true, value_parser = crate::args::int_in(1usize, 1_000_000))]
     cycles: usize,
-    /// Return Delay Time of every servo, us (provisioning sets 0).
-    #[arg(long, default_value_t = 0)]
+    /// Return Delay Time of every servo, us, in [0, 508] (the register's 2 us steps;
+    /// provisioning sets 0).
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true, value_parser = crate::args::int_in(0u32, 508))]
     return_delay_us: u32,
     /// Print JSON.
     #[arg(long)]
@@ -162,7 +163,8 @@ pub fn run(a: BenchBusArgs) -> anyhow::Result<()> {
                 "ratio_mean": ratio_mean,
                 "ratio_p50": ratio_p50,
                 "target_ratio": TARGET_RATIO,
-                "within_target": ratio_p50 <= TARGET_RATIO,
+                // Nothing measured (or a NaN ratio) is never "within target".
+                "within_target": achieved.cycles > 0 && ratio_p50 <= TARGET_RATIO,
                 "stale_reads": stale,
             }))?
         );

@@ -31,14 +31,14 @@ pub struct BenchLoopArgs {
     /// The policy (default: the 2 x 512 MLP test policy).
     #[arg(long)]
     policy: Option<PathBuf>,
-    /// Control cycles for the compute figures.
-    #[arg(long, default_value_t = 5000)]
+    /// Control cycles for the compute figures, in [1, 10000000].
+    #[arg(long, default_value_t = 5000, allow_hyphen_values = true, value_parser = crate::args::int_in(1u64, 10_000_000))]
     cycles: u64,
-    /// Inference calls for the inference figures.
-    #[arg(long, default_value_t = 5000)]
+    /// Inference calls for the inference figures, in [1, 10000000].
+    #[arg(long, default_value_t = 5000, allow_hyphen_values = true, value_parser = crate::args::int_in(1usize, 10_000_000))]
     inferences: usize,
-    /// Seconds of real-time running for the jitter figure (0 skips it).
-    #[arg(long, default_value_t = 60.0)]
+    /// Seconds of real-time running for the jitter figure, in [0, 3600] (0 skips it).
+    #[arg(long, default_value_t = 60.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.0, 3600.0))]
     jitter_seconds: f64,
     /// Also time onnxruntime on the same file (scripts/bench_onnxruntime.py in .venv).
     #[arg(long)]

@@ -52,27 +52,27 @@ pub struct EvalArgs {
     /// The reference motion the policy imitates (ball position, pose and ankle errors).
     #[arg(long, default_value_os_t = default_reference_path())]
     pub reference: PathBuf,
-    /// Episodes.
-    #[arg(long, default_value_t = 50)]
+    /// Episodes, in [1, 100000].
+    #[arg(long, default_value_t = 50, allow_hyphen_values = true, value_parser = crate::args::int_in(1usize, 100_000))]
     pub episodes: usize,
-    /// Seconds of policy per episode (after the ramp; default: the policy's clip
-    /// duration, one kick, or 2 s for a policy without a clip).
-    #[arg(long)]
+    /// Seconds of policy per episode (after the ramp), in [0.01, 600] (default: the
+    /// policy's clip duration, one kick, or 2 s for a policy without a clip).
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.01, MAX_EPISODE_S))]
     pub seconds: Option<f64>,
-    /// Min-jerk ramp to the policy's start pose, s.
-    #[arg(long, default_value_t = 1.0)]
+    /// Min-jerk ramp to the policy's start pose, s, in [0.2, 60].
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.2, 60.0))]
     pub ramp: f64,
-    /// Hold of the last targets after the policy, s.
-    #[arg(long, default_value_t = 1.0)]
+    /// Hold of the last targets after the policy, s, in [0, 60].
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.0, 60.0))]
     pub hold: f64,
-    /// Seed of episode 0 (episode i uses seed + i).
-    #[arg(long, default_value_t = 0)]
+    /// Seed of episode 0 (episode i uses seed + i), in [0, 18446744073709551615].
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true, value_parser = crate::args::int_in(0u64, u64::MAX))]
     pub seed: u64,
-    /// Threads the episodes run on.
-    #[arg(long, default_value_t = 2)]
+    /// Threads the episodes run on, in [1, 64].
+    #[arg(long, default_value_t = 2, allow_hyphen_values = true, value_parser = crate::args::int_in(1usize, 64))]
     pub threads: usize,
-    /// Multiplies every servo's stall torque.
-    #[arg(long, default_value_t = 1.0)]
+    /// Multiplies every servo's stall torque, in [0.1, 10].
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.1, 10.0))]
     pub torque_scale: f64,
     /// Write the plots (ankles_top.png, pelvis_top.png, chest_height.png,
     /// min_foot_ball.png, ball_travel.png) into this folder.
@@ -206,17 +206,13 @@ impl Robot for Recording<'_> {
     }
 }
 
+/// Longest episode, s (the bound of `--seconds`).
+const MAX_EPISODE_S: f64 = 600.0;
+
 /// Run `marta eval`.
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let wall = Instant::now();
-    ensure!(a.episodes > 0, "--episodes must be at least 1");
-    ensure!(a.threads > 0, "--threads must be at least 1");
-    ensure!(a.ramp >= 0.0 && a.ramp.is_finite(), "--ramp must be >= 0");
-    ensure!(a.hold >= 0.0 && a.hold.is_finite(), "--hold must be >= 0");
-    ensure!(
-        a.torque_scale > 0.0 && a.torque_scale.is_finite(),
-        "--torque-scale must be positive"
-    );
+    // --episodes, --threads, --ramp, --hold, --torque-scale: ranges in their parsers.
     let cfg = Arc::new(load_config(&a.config)?);
     let bytes = std::fs::read(&a.policy).with_context(|| format!("cannot read policy {}", a.policy.display()))?;
     let reference = ReferenceMotion::load(&a.reference)
@@ -241,9 +237,11 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     } else {
         2.0
     });
+    // --seconds is bounded by its parser; the clip's duration comes from the file.
     ensure!(
-        seconds > 0.0 && seconds.is_finite(),
-        "--seconds must be positive (an evaluation has an end)"
+        seconds > 0.0 && seconds <= MAX_EPISODE_S,
+        "{}: clip duration {seconds} s is outside (0, {MAX_EPISODE_S}]; give --seconds",
+        a.policy.display()
     );
     let period_s = 1.0 / rate;
     let lc = LoopConfig {

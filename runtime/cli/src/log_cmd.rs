@@ -51,10 +51,19 @@ pub fn run(cmd: LogCommand) -> anyhow::Result<()> {
                 a.mcap.is_some() || a.csv.is_some(),
                 "give --mcap FILE and/or --csv FILE"
             );
+            // Before anything is read or written: no output is the log or the other output.
+            if let Some(csv) = &a.csv {
+                crate::args::refuse_overwrite(("--csv", csv), &[("LOG", &a.log)])?;
+            }
+            if let Some(mcap) = &a.mcap {
+                let mut inputs = vec![("LOG", a.log.as_path())];
+                inputs.extend(a.csv.as_deref().map(|c| ("--csv", c)));
+                crate::args::refuse_overwrite(("--mcap", mcap), &inputs)?;
+            }
             let l = read_log(&a.log)?;
-            if let Some(why) = &l.truncated {
+            if let Some(why) = l.damage() {
                 eprintln!(
-                    "warning: {}: {why}; exporting the {} complete records",
+                    "warning: {}: {why}; exporting the {} intact records",
                     a.log.display(),
                     l.records.len()
                 );
@@ -80,14 +89,12 @@ pub fn info(path: &Path, l: &Log) -> String {
         "{}: {} records over {:.2} s at {} Hz, {} joints, source \"{}\"{}",
         path.display(),
         l.records.len(),
-        (last - first) as f64 * 1e-9,
+        // Signed: a clock that stepped back gives a negative span, not a wrapped one.
+        (last as i128 - first as i128) as f64 * 1e-9,
         1.0 / l.header.period_s,
         l.header.joints.len(),
         l.header.source,
-        l.truncated
-            .as_ref()
-            .map(|t| format!(" (truncated: {t})"))
-            .unwrap_or_default()
+        l.damage().map(|d| format!(" (damaged: {d})")).unwrap_or_default()
     )
 }
 

@@ -22,6 +22,7 @@ pub struct PlotArgs {
 
 /// Run `marta log plot`.
 pub fn run(a: PlotArgs) -> anyhow::Result<()> {
+    crate::args::refuse_overwrite(("--out", &a.out), &[("LOG", &a.log)])?;
     crate::plot::register_font()?;
     let log = read_log(&a.log)?;
     anyhow::ensure!(!log.records.is_empty(), "{}: no records", a.log.display());
@@ -35,6 +36,12 @@ pub fn run(a: PlotArgs) -> anyhow::Result<()> {
     } else {
         a.joints.clone()
     };
+    anyhow::ensure!(
+        !names.is_empty() && names.len() <= marta_config::JOINT_COUNT,
+        "--joints: {} names given, a plot takes 1 to {}",
+        names.len(),
+        marta_config::JOINT_COUNT
+    );
     let mut idx = Vec::new();
     for n in &names {
         let j = log
@@ -43,6 +50,14 @@ pub fn run(a: PlotArgs) -> anyhow::Result<()> {
             .iter()
             .position(|x| x == n)
             .with_context(|| format!("no joint \"{n}\" in the log (joints: {})", log.header.joints.join(", ")))?;
+        // read_log refuses a header whose joint count is not the records'; kept as a
+        // guard on the index all the same.
+        anyhow::ensure!(
+            j < marta_config::JOINT_COUNT,
+            "{}: joint \"{n}\" is number {j} in the header, the records have {}",
+            a.log.display(),
+            marta_config::JOINT_COUNT
+        );
         idx.push(j);
     }
     draw(&a.out, &log, &names, &idx).map_err(|e| anyhow::anyhow!("drawing {}: {e}", a.out.display()))?;
@@ -55,6 +70,18 @@ pub fn run(a: PlotArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Smallest and largest finite value ((-1, 1) when there is none).
+fn finite_range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = vals
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
+    if lo <= hi {
+        (lo, hi)
+    } else {
+        (-1.0, 1.0)
+    }
+}
+
 fn draw(
     out: &Path,
     log: &marta_runtime::recorder::Log,
@@ -65,26 +92,27 @@ fn draw(
     root.fill(&WHITE)?;
     let (top, bottom) = root.split_vertically(700);
     let t0 = log.records[0].t_ns;
-    let t = |r: &marta_runtime::recorder::Record| (r.t_ns - t0) as f64 * 1e-9;
-    let t_end = log.records.last().map_or(1.0, t).max(1e-3);
+    // Signed: a clock that steps back plots before 0 instead of wrapping.
+    let t = |r: &marta_runtime::recorder::Record| (r.t_ns as i128 - t0 as i128) as f64 * 1e-9;
+    let (t_lo, t_hi) = finite_range(log.records.iter().map(t));
+    let t_range = t_lo.min(0.0)..t_hi.max(t_lo.min(0.0) + 1e-3);
     let cols = 4;
     let rows = idx.len().div_ceil(cols).max(1);
     let cells = top.split_evenly((rows, cols));
     for (k, (&j, name)) in idx.iter().zip(names).enumerate() {
-        let (mut lo, mut hi) = (f64::MAX, f64::MIN);
-        for r in &log.records {
-            for v in [r.position_rad[j], r.target_rad[j]] {
-                lo = lo.min(f64::from(v).to_degrees());
-                hi = hi.max(f64::from(v).to_degrees());
-            }
-        }
+        // NaN and infinite samples (a dead sensor) are left out of the axis range.
+        let (lo, hi) = finite_range(
+            log.records
+                .iter()
+                .flat_map(|r| [r.position_rad[j], r.target_rad[j]].map(|v| f64::from(v).to_degrees())),
+        );
         let pad = ((hi - lo) * 0.1).max(0.5);
         let mut chart = ChartBuilder::on(&cells[k])
             .caption(name, ("sans-serif", 16))
             .margin(6)
             .x_label_area_size(28)
             .y_label_area_size(44)
-            .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))?;
+            .build_cartesian_2d(t_range.clone(), (lo - pad)..(hi + pad))?;
         chart
             .configure_mesh()
             .x_desc("t [s]")
@@ -95,7 +123,8 @@ fn draw(
             .draw_series(LineSeries::new(
                 log.records
                     .iter()
-                    .map(|r| (t(r), f64::from(r.target_rad[j]).to_degrees())),
+                    .map(|r| (t(r), f64::from(r.target_rad[j]).to_degrees()))
+                    .filter(|p| p.1.is_finite()),
                 &RED,
             ))?
             .label("target")
@@ -104,7 +133,8 @@ fn draw(
             .draw_series(LineSeries::new(
                 log.records
                     .iter()
-                    .map(|r| (t(r), f64::from(r.position_rad[j]).to_degrees())),
+                    .map(|r| (t(r), f64::from(r.position_rad[j]).to_degrees()))
+                    .filter(|p| p.1.is_finite()),
                 &BLUE,
             ))?
             .label("measured")
@@ -122,7 +152,7 @@ fn draw(
         .records
         .iter()
         .filter(|r| r.timings_ns.iter().any(|&x| x > 0))
-        .map(|r| f64::from(r.timings_ns[1] + r.timings_ns[2] + r.timings_ns[3] + r.timings_ns[5]) * 1e-3)
+        .map(|r| [1, 2, 3, 5].iter().map(|&p| f64::from(r.timings_ns[p])).sum::<f64>() * 1e-3)
         .collect();
     let total: Vec<f64> = log
         .records

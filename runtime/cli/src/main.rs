@@ -8,13 +8,18 @@
 //! marta servo scan|provision|verify                               Dynamixel scan and provisioning
 //! marta eval --policy P [--episodes N] [--plots DIR] [--json]     evaluate a kick policy (Table 4)
 //! ```
-//! A bad configuration prints every problem it has and exits with status 2.
+//! Exit status: 0 on success; 2 for a usage error (an unknown argument, a number outside
+//! its range: one line on stderr) or a bad configuration (every problem it has, located);
+//! 1 for any other failure (one `error:` line on stderr).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+#[cfg(test)]
+use clap::CommandFactory;
 use clap::{Parser, Subcommand};
 
+mod args;
 #[cfg(feature = "sim")]
 mod bench_bus;
 #[cfg(feature = "sim")]
@@ -125,8 +130,31 @@ impl std::fmt::Display for ConfigFailure {
 
 impl std::error::Error for ConfigFailure {}
 
+/// Parse the command line; a usage error is one line on stderr and exit status 2 (help and
+/// version print as clap writes them).
+fn parse() -> Result<Cli, ExitCode> {
+    use clap::error::ErrorKind;
+    match Cli::try_parse() {
+        Ok(cli) => Ok(cli),
+        Err(e) if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) => e.exit(),
+        Err(e) if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => e.exit(),
+        Err(e) => {
+            let text = e.render().to_string();
+            let line = text
+                .lines()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("error: bad arguments");
+            eprintln!("{line}");
+            Err(ExitCode::from(2))
+        }
+    }
+}
+
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match parse() {
+        Ok(cli) => cli,
+        Err(code) => return code,
+    };
     let result = match cli.command {
         #[cfg(feature = "sim")]
         Command::Sim { command } => sim_cmd::run(command),
@@ -168,5 +196,108 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every subcommand, with its path from `marta`.
+    fn leaves(cmd: &clap::Command, path: Vec<String>, out: &mut Vec<(Vec<String>, clap::Command)>) {
+        if cmd.get_subcommands().next().is_none() {
+            out.push((path, cmd.clone()));
+            return;
+        }
+        for sub in cmd.get_subcommands() {
+            let mut p = path.clone();
+            p.push(sub.get_name().to_string());
+            leaves(sub, p, out);
+        }
+    }
+
+    /// Whether an argument's value is a number (whatever parser it has: the ids compare
+    /// the parsed type).
+    fn is_numeric(arg: &clap::Arg) -> bool {
+        use clap::builder::ValueParser;
+        let t = arg.get_value_parser().type_id();
+        [
+            ValueParser::new(args::f64_in(0.0, 1.0)).type_id(),
+            ValueParser::new(args::int_in(0u8, 1)).type_id(),
+            ValueParser::new(args::int_in(0u16, 1)).type_id(),
+            ValueParser::new(args::int_in(0u32, 1)).type_id(),
+            ValueParser::new(args::int_in(0u64, 1)).type_id(),
+            ValueParser::new(args::int_in(0usize, 1)).type_id(),
+            ValueParser::new(args::int_in(0i32, 1)).type_id(),
+            ValueParser::new(args::int_in(0i64, 1)).type_id(),
+        ]
+        .contains(&t)
+    }
+
+    /// The command line for one argument's value, with a placeholder for each required one.
+    fn argv(path: &[String], cmd: &clap::Command, arg: &clap::Arg, value: &str) -> Vec<String> {
+        let mut v = vec!["marta".to_string()];
+        v.extend(path.iter().cloned());
+        for other in cmd
+            .get_arguments()
+            .filter(|a| a.is_required_set() && a.get_id() != arg.get_id())
+        {
+            match other.get_long() {
+                Some(l) => v.extend([format!("--{l}"), "x".into()]),
+                None => v.push("x".into()),
+            }
+        }
+        v.extend([
+            format!("--{}", arg.get_long().expect("numeric arguments are long options")),
+            value.into(),
+        ]);
+        v
+    }
+
+    /// Every numeric argument of every subcommand: its help states a range, the parser
+    /// refuses NaN, infinities, negative and absurd values with that same range in one
+    /// line, negative numbers reach the parser, and its default is inside the range.
+    #[test]
+    fn every_numeric_argument_has_a_documented_range_and_refuses_bad_values() {
+        let mut all = Vec::new();
+        leaves(&Cli::command(), Vec::new(), &mut all);
+        let mut checked = 0;
+        for (path, cmd) in &all {
+            for arg in cmd.get_arguments().filter(|a| is_numeric(a)) {
+                let name = format!("marta {} --{}", path.join(" "), arg.get_long().unwrap_or("?"));
+                assert!(
+                    arg.is_allow_hyphen_values_set(),
+                    "{name}: negative numbers do not reach the parser"
+                );
+                let help = arg.get_help().map(|h| h.to_string()).unwrap_or_default();
+                let mut range = None;
+                for bad in ["nan", "inf", "-inf", "-1", "1e300", "-1e300", "abc"] {
+                    let e = Cli::try_parse_from(argv(path, cmd, arg, bad))
+                        .err()
+                        .unwrap_or_else(|| panic!("{name} {bad} was accepted"));
+                    assert_eq!(e.kind(), clap::error::ErrorKind::ValueValidation, "{name} {bad}: {e}");
+                    let msg = e.to_string();
+                    let first = msg.lines().next().unwrap().to_string();
+                    let r = first[first
+                        .rfind('[')
+                        .unwrap_or_else(|| panic!("{name} {bad}: no range in {first}"))..]
+                        .to_string();
+                    assert!(
+                        help.contains(&r),
+                        "{name}: help \"{help}\" does not state the range {r}"
+                    );
+                    range = Some(r);
+                }
+                for d in arg.get_default_values() {
+                    let d = d.to_str().unwrap();
+                    assert!(
+                        Cli::try_parse_from(argv(path, cmd, arg, d)).is_ok(),
+                        "{name}: default {d} is outside {range:?}"
+                    );
+                }
+                checked += 1;
+            }
+        }
+        assert!(checked >= 30, "only {checked} numeric arguments found");
     }
 }

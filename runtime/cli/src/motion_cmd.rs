@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use clap::{Args, Subcommand, ValueEnum};
 use marta_sim::model::RobotModel;
 use marta_sim::motion::reference::Procedure;
@@ -56,20 +56,21 @@ pub struct RetargetArgs {
     /// DeepMimic skeleton of a motion file (default: the shipped humanoid3d.txt).
     #[arg(long)]
     skeleton: Option<PathBuf>,
-    /// Frame rate of a SoccerKicks file, frames/s.
-    #[arg(long, default_value_t = soccerkicks::FPS)]
+    /// Frame rate of a SoccerKicks file, frames/s, in [1, 1000].
+    #[arg(long, default_value_t = soccerkicks::FPS, allow_hyphen_values = true, value_parser = crate::args::f64_in(1.0, 1000.0))]
     fps: f64,
     /// Clip id recorded in the reference (default: from the clip's name).
     #[arg(long)]
     id: Option<String>,
-    /// What the policy imitates: 1 = joint angles (IK), 2 = rescaled positions.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    /// What the policy imitates, in [1, 2]: 1 = joint angles (IK), 2 = rescaled positions.
+    #[arg(long, default_value_t = 1, allow_hyphen_values = true, value_parser = crate::args::int_in(1u8, 2))]
     procedure: u8,
-    /// `leg` (Marta's leg length over the human's), `none`, or a factor.
+    /// `leg` (Marta's leg length over the human's), `none`, or a factor in [0.1, 10].
     #[arg(long, default_value = "leg")]
     scale: String,
-    /// Pelvis travel along x from the first to the last frame, m, or `none` (thesis 5.3: 0.5).
-    #[arg(long, default_value = "0.5")]
+    /// Pelvis travel along x from the first to the last frame, m, in [-5, 5], or `none`
+    /// (thesis 5.3: 0.5).
+    #[arg(long, default_value = "0.5", allow_hyphen_values = true)]
     pelvis_travel: String,
     /// Mirror a left-footed kick (auto), never, or always.
     #[arg(long, value_enum, default_value_t = MirrorArg::Auto)]
@@ -91,11 +92,11 @@ pub struct PlotArgs {
     /// The PNG to write.
     #[arg(long)]
     out: PathBuf,
-    /// Image width, px.
-    #[arg(long, default_value_t = 1400)]
+    /// Image width, px, in [400, 8000].
+    #[arg(long, default_value_t = 1400, allow_hyphen_values = true, value_parser = crate::args::int_in(400u32, 8000))]
     width: u32,
-    /// Image height, px.
-    #[arg(long, default_value_t = 1000)]
+    /// Image height, px, in [400, 8000].
+    #[arg(long, default_value_t = 1000, allow_hyphen_values = true, value_parser = crate::args::int_in(400u32, 8000))]
     height: u32,
 }
 
@@ -108,11 +109,12 @@ pub struct ReplayArgs {
     /// The reference motion.
     #[arg(long = "ref")]
     reference: PathBuf,
-    /// Seconds to replay (default: one cycle; longer spans loop with the pelvis offset).
-    #[arg(long)]
+    /// Seconds to replay, in [0.01, 600] (default: one cycle; longer spans loop with the
+    /// pelvis offset).
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.01, 600.0))]
     seconds: Option<f64>,
-    /// Sample period, s.
-    #[arg(long, default_value_t = 0.01)]
+    /// Sample period, s, in [0.001, 0.1].
+    #[arg(long, default_value_t = 0.01, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.001, 0.1))]
     dt: f64,
     /// Print the report as JSON.
     #[arg(long)]
@@ -178,10 +180,7 @@ fn parse_scale(s: &str) -> anyhow::Result<Scale> {
         "leg" => Scale::LegLength,
         "none" => Scale::Factor(1.0),
         f => Scale::Factor(
-            f.parse::<f64>()
-                .ok()
-                .filter(|f| *f > 0.0 && f.is_finite())
-                .with_context(|| format!("--scale {f}: not leg, none or a positive number"))?,
+            crate::args::f64_in(0.1, 10.0)(f).map_err(|e| anyhow::anyhow!("--scale {f}: not leg or none, and {e}"))?,
         ),
     })
 }
@@ -190,10 +189,7 @@ fn parse_travel(s: &str) -> anyhow::Result<Option<f64>> {
     Ok(match s {
         "none" => None,
         v => Some(
-            v.parse::<f64>()
-                .ok()
-                .filter(|v| v.is_finite())
-                .with_context(|| format!("--pelvis-travel {v}: not a distance in m or none"))?,
+            crate::args::f64_in(-5.0, 5.0)(v).map_err(|e| anyhow::anyhow!("--pelvis-travel {v}: not none, and {e}"))?,
         ),
     })
 }
@@ -211,6 +207,9 @@ struct RetargetSummary<'a> {
 }
 
 fn retarget(a: RetargetArgs) -> anyhow::Result<()> {
+    let mut inputs = vec![("--config", a.config.as_path()), ("--clip", Path::new(&a.clip))];
+    inputs.extend(a.skeleton.as_deref().map(|s| ("--skeleton", s)));
+    crate::args::refuse_overwrite(("--out", &a.out), &inputs)?;
     let cfg = load_config(&a.config)?;
     let model = RobotModel::new(&cfg)?;
     let clip = load_clip(&a)?;
@@ -316,11 +315,16 @@ fn plot_err(e: impl std::fmt::Display) -> anyhow::Error {
 }
 
 fn plot(a: &PlotArgs) -> anyhow::Result<()> {
+    crate::args::refuse_overwrite(("--out", &a.out), &[("--ref", &a.reference)])?;
     crate::plot::register_font()?;
     let r = ReferenceMotion::load(&a.reference)?;
     let d = r.duration_s();
-    let n = (d / 0.01).ceil() as usize;
-    let samples: Vec<_> = (0..=n).map(|i| r.sample((i as f64 * 0.01).min(d - 1e-9))).collect();
+    // Every 10 ms, and never more than MAX_PLOT_SAMPLES samples (the loader bounds the
+    // duration; this bounds the memory of a plot whatever it is).
+    const MAX_PLOT_SAMPLES: f64 = 100_000.0;
+    let n = (d / 0.01).ceil().clamp(1.0, MAX_PLOT_SAMPLES) as usize;
+    let step = d / n as f64;
+    let samples: Vec<_> = (0..=n).map(|i| r.sample((i as f64 * step).min(d - 1e-9))).collect();
     // (x, y) for the top view, (x, z) for the side view.
     let (xy, xz) = (false, true);
     let track = |k: Keypoint, robot: bool, side: bool| -> Series {

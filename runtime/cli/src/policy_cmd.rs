@@ -41,14 +41,14 @@ pub struct ContractArgs {
     /// The robot configuration.
     #[arg(long, default_value_os_t = marta_config::default_config_path())]
     pub config: PathBuf,
-    /// Control rate the policy runs at, Hz.
-    #[arg(long, default_value_t = 50.0)]
+    /// Control rate the policy runs at, Hz, in [1, 1000].
+    #[arg(long, default_value_t = 50.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(1.0, 1000.0))]
     pub rate: f64,
     /// Reference clip id.
     #[arg(long, default_value = "")]
     pub clip: String,
-    /// Reference clip duration, s (the phase input runs over it).
-    #[arg(long, default_value_t = 0.0)]
+    /// Reference clip duration, s, in [0, 600] (the phase input runs over it; 0: no clip).
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.0, 600.0))]
     pub clip_duration: f64,
     /// A reference motion (`marta motion retarget` output): sets the clip id, its
     /// duration and the start pose (the clip's first frame) instead.
@@ -71,8 +71,8 @@ pub struct CheckArgs {
     /// The robot configuration.
     #[arg(long, default_value_os_t = marta_config::default_config_path())]
     pub config: PathBuf,
-    /// Control rate it will run at, Hz (default: the policy's own).
-    #[arg(long)]
+    /// Control rate it will run at, Hz, in [1, 1000] (default: the policy's own).
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::f64_in(1.0, 1000.0))]
     pub rate: Option<f64>,
 }
 

@@ -37,12 +37,15 @@ pub struct RunArgs {
     /// The ONNX policy.
     #[arg(long)]
     pub policy: PathBuf,
-    /// Control rate, Hz (default: the policy's own; a different one is refused).
-    #[arg(long)]
+    /// Control rate, Hz, in [1, 1000] (default: the policy's own; a different one is refused).
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::f64_in(1.0, 1000.0))]
     pub rate: Option<f64>,
-    /// Seconds of policy (after the ramp); 0 runs until SIGINT/SIGTERM.
-    #[arg(long, default_value_t = 10.0)]
+    /// Seconds of policy (after the ramp), in [0.01, 86400].
+    #[arg(long, default_value_t = 10.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.01, 86400.0))]
     pub seconds: f64,
+    /// Run the policy until SIGINT/SIGTERM instead of for --seconds.
+    #[arg(long, conflicts_with = "seconds")]
+    pub forever: bool,
     /// Flight log file.
     #[arg(long)]
     pub log: Option<PathBuf>,
@@ -52,26 +55,26 @@ pub struct RunArgs {
     /// Never enable torque, never write targets.
     #[arg(long)]
     pub dry_run: bool,
-    /// Min-jerk ramp to the policy's start pose, s.
-    #[arg(long, default_value_t = 1.0)]
+    /// Min-jerk ramp to the policy's start pose, s, in [0.2, 60].
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.2, 60.0))]
     pub ramp: f64,
-    /// Hold after stop/fault before torque off, s.
-    #[arg(long, default_value_t = 0.5)]
+    /// Hold after stop/fault before torque off, s, in [0.1, 60].
+    #[arg(long, default_value_t = 0.5, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.1, 60.0))]
     pub hold: f64,
     /// Simulator: run at wall-clock speed (real-time mode).
     #[arg(long)]
     pub real_time: bool,
-    /// SCHED_FIFO priority for the loop thread.
-    #[arg(long)]
+    /// SCHED_FIFO priority for the loop thread, in [1, 99].
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::int_in(1i32, 99))]
     pub fifo: Option<i32>,
     /// mlockall the process.
     #[arg(long)]
     pub mlockall: bool,
-    /// Pin the loop thread to this CPU.
-    #[arg(long)]
+    /// Pin the loop thread to this CPU, in [0, 1023].
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::int_in(0usize, 1023))]
     pub cpu: Option<usize>,
-    /// Simulator seed.
-    #[arg(long, default_value_t = 0)]
+    /// Simulator seed, in [0, 18446744073709551615].
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true, value_parser = crate::args::int_in(0u64, u64::MAX))]
     pub seed: u64,
 }
 
@@ -92,6 +95,9 @@ struct RunSummary {
 
 /// Run `marta run`.
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
+    if let Some(log) = &a.log {
+        crate::args::refuse_overwrite(("--log", log), &[("--policy", &a.policy), ("--config", &a.config)])?;
+    }
     let cfg = load_config(&a.config)?;
     let bytes = std::fs::read(&a.policy).with_context(|| format!("cannot read policy {}", a.policy.display()))?;
     let rate = match a.rate {
@@ -100,9 +106,6 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     };
     if !(rate > 0.0 && rate <= 1000.0) {
         bail!("rate {rate} Hz is outside (0, 1000]");
-    }
-    if a.seconds < 0.0 {
-        bail!("--seconds must be >= 0");
     }
     let expected = expected_for_file(&cfg, rate, &a.policy, &bytes)?;
     // Refused here, before torque is ever enabled.
@@ -123,7 +126,8 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let period_s = 1.0 / rate;
     let lc = LoopConfig {
         period_ns: (period_s * 1e9).round() as u64,
-        duration_ns: (a.seconds * 1e9).round() as u64,
+        // 0: until a signal, only when spelled `--forever` (--seconds is at least 0.01 s).
+        duration_ns: if a.forever { 0 } else { (a.seconds * 1e9).round() as u64 },
         ramp_s: a.ramp,
         hold_s: a.hold,
         dry_run: a.dry_run,

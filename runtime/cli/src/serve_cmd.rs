@@ -47,8 +47,8 @@ pub struct ServeArgs {
     /// every servo's torque has been switched on).
     #[arg(long)]
     no_hold: bool,
-    /// Seed of the sensor noise and of random faults.
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the sensor noise and of random faults, in [0, 18446744073709551615].
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true, value_parser = crate::args::int_in(0u64, u64::MAX))]
     seed: u64,
     /// Where to write the generated `marta.toml` (default: a new temporary directory,
     /// removed on exit).
@@ -61,6 +61,9 @@ pub struct ServeArgs {
 
 /// Run `marta sim serve`.
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
+    if let Some(out) = &a.out_config {
+        crate::args::refuse_overwrite(("--out-config", out), &[("--config", &a.config)])?;
+    }
     let text = std::fs::read_to_string(&a.config).with_context(|| format!("cannot read {}", a.config.display()))?;
     let mut text = text;
     for bus in &a.protocol2 {
@@ -77,6 +80,10 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         .iter()
         .map(|s| s.parse::<Fault>())
         .collect::<Result<Vec<_>, _>>()?;
+    let targets = marta_sim::virtual_bus::FaultTargets::of(&cfg);
+    for f in &faults {
+        targets.check(f)?;
+    }
     let options = VirtualOptions {
         sim: marta_sim::SimConfig {
             seed: a.seed,
@@ -156,10 +163,10 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
             let line = line.trim();
             let reply = if let Some(spec) = line.strip_prefix("fault ") {
                 match spec.trim().parse::<Fault>() {
-                    Ok(f) => {
-                        faults.inject(f);
-                        "ok".to_string()
-                    }
+                    Ok(f) => match faults.inject(f) {
+                        Ok(()) => "ok".to_string(),
+                        Err(e) => format!("error: {e}"),
+                    },
                     Err(e) => format!("error: {e}"),
                 }
             } else if line == "clear" {

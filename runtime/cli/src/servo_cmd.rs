@@ -44,18 +44,18 @@ pub struct ScanArgs {
     /// Serial port.
     #[arg(long)]
     port: String,
-    /// Baud rate, bit/s.
-    #[arg(long, default_value_t = 1_000_000)]
+    /// Baud rate, bit/s, in [9600, 4500000].
+    #[arg(long, default_value_t = 1_000_000, allow_hyphen_values = true, value_parser = crate::args::int_in(9600u32, 4_500_000))]
     baud: u32,
-    /// Protocol: 1 (1.0) or 2 (2.0).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    /// Protocol, in [1, 2]: 1 (1.0) or 2 (2.0).
+    #[arg(long, default_value_t = 1, allow_hyphen_values = true, value_parser = crate::args::int_in(1u8, 2))]
     protocol: u8,
     /// IDs to try, `FIRST-LAST` (1.0 pings each one).
     #[arg(long, default_value = "0-253")]
     ids: String,
-    /// Wait per missing ID beyond the wire time, ms (the adapter's latency timer: 16 ms
-    /// by default, 1 ms once set low).
-    #[arg(long, default_value_t = 20)]
+    /// Wait per missing ID beyond the wire time, ms, in [0, 1000] (the adapter's latency
+    /// timer: 16 ms by default, 1 ms once set low).
+    #[arg(long, default_value_t = 20, allow_hyphen_values = true, value_parser = crate::args::int_in(0u64, 1000))]
     margin_ms: u64,
     /// Print JSON.
     #[arg(long)]
@@ -71,8 +71,8 @@ pub struct ConfigArgs {
     /// Only these buses (default: all). Repeatable.
     #[arg(long = "bus", value_name = "NAME")]
     buses: Vec<String>,
-    /// Margin of each transaction's deadline beyond the wire time, ms.
-    #[arg(long, default_value_t = 20)]
+    /// Margin of each transaction's deadline beyond the wire time, ms, in [0, 1000].
+    #[arg(long, default_value_t = 20, allow_hyphen_values = true, value_parser = crate::args::int_in(0u64, 1000))]
     margin_ms: u64,
     /// Print JSON.
     #[arg(long)]

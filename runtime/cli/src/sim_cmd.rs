@@ -29,14 +29,14 @@ pub struct WorldArgs {
     /// The robot configuration.
     #[arg(long, default_value_os_t = marta_config::default_config_path())]
     config: PathBuf,
-    /// Physics step, s.
-    #[arg(long, default_value_t = 0.001)]
+    /// Physics step, s, in [0.0001, 0.01].
+    #[arg(long, default_value_t = 0.001, allow_hyphen_values = true, value_parser = crate::args::f64_in(1e-4, 0.01))]
     physics_dt: f64,
     /// rapier joint kind.
     #[arg(long, value_enum, default_value_t = Kind::Impulse)]
     joint_kind: Kind,
-    /// Seed of the sensor noise.
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the sensor noise, in [0, 18446744073709551615].
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true, value_parser = crate::args::int_in(0u64, u64::MAX))]
     seed: u64,
 }
 
@@ -57,6 +57,18 @@ impl From<Kind> for JointKind {
 }
 
 impl WorldArgs {
+    /// `--seconds` and `--period` each have their range; together they must give at
+    /// least one control step, and a control period no shorter than the physics step.
+    fn check_period(&self, seconds: f64, period: f64) -> anyhow::Result<()> {
+        if !(period >= self.physics_dt) {
+            bail!("--period {period} s is shorter than --physics-dt {} s", self.physics_dt);
+        }
+        if !(period <= seconds) {
+            bail!("--period {period} s is longer than --seconds {seconds} s: no control step would run");
+        }
+        Ok(())
+    }
+
     fn sim_config(&self, kind: Kind) -> SimConfig {
         SimConfig {
             physics_dt_s: self.physics_dt,
@@ -72,11 +84,11 @@ impl WorldArgs {
 pub struct StandArgs {
     #[command(flatten)]
     world: WorldArgs,
-    /// Simulated seconds.
-    #[arg(long, default_value_t = 10.0)]
+    /// Simulated seconds, in [0.01, 3600].
+    #[arg(long, default_value_t = 10.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.01, 3600.0))]
     seconds: f64,
-    /// Control period, s.
-    #[arg(long, default_value_t = 0.01)]
+    /// Control period, s, in [0.001, 0.1] (at least the physics step, at most --seconds).
+    #[arg(long, default_value_t = 0.01, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.001, 0.1))]
     period: f64,
     /// Print the summary as JSON.
     #[arg(long)]
@@ -88,9 +100,7 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
     match cmd {
         SimCommand::Serve(a) => crate::serve_cmd::run(a),
         SimCommand::Stand(a) => {
-            if !(a.seconds > 0.0 && a.period > 0.0) {
-                bail!("--seconds and --period must be positive");
-            }
+            a.world.check_period(a.seconds, a.period)?;
             let cfg = Arc::new(load_config(&a.world.config)?);
             let mut robot = SimRobot::new(cfg, a.world.sim_config(a.world.joint_kind))?;
             let report = marta_sim::stand::stand(&mut robot, a.seconds, a.period)?;
@@ -123,14 +133,16 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
 pub struct BenchSimArgs {
     #[command(flatten)]
     world: WorldArgs,
-    /// Simulated seconds per world.
-    #[arg(long, default_value_t = 10.0)]
+    /// Simulated seconds per world, in [0.01, 3600].
+    #[arg(long, default_value_t = 10.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.01, 3600.0))]
     seconds: f64,
-    /// Control period, s (one read + write per period).
-    #[arg(long, default_value_t = 0.01)]
+    /// Control period, s, in [0.001, 0.1] (one read + write per period; at least the
+    /// physics step, at most --seconds).
+    #[arg(long, default_value_t = 0.01, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.001, 0.1))]
     period: f64,
-    /// Thread counts to run (one world per thread); default 1 and every core.
-    #[arg(long, value_delimiter = ',')]
+    /// Thread counts to run (one world per thread), each in [1, 256]; default 1 and
+    /// every core.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, value_parser = crate::args::int_in(1usize, 256))]
     threads: Vec<usize>,
     /// Benchmark both joint kinds (impulse and multibody) instead of --joint-kind.
     #[arg(long)]
@@ -209,6 +221,7 @@ fn stand_world(
 
 /// Run `marta bench sim`.
 pub fn bench(a: BenchSimArgs) -> anyhow::Result<()> {
+    a.world.check_period(a.seconds, a.period)?;
     let cfg = Arc::new(load_config(&a.world.config)?);
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = if a.threads.is_empty() {

@@ -18,7 +18,7 @@ fn policy(name: &str) -> PathBuf {
 /// Start an open-ended run logging to `log`, and wait until its first block is on disk.
 fn start(log: &Path) -> Child {
     let child = marta()
-        .args(["run", "--seconds", "0", "--json", "--policy"])
+        .args(["run", "--forever", "--json", "--policy"])
         .arg(policy("hold.onnx"))
         .arg("--log")
         .arg(log)
