@@ -495,6 +495,11 @@ const IMU_MAX_OFFSET_M: f64 = 0.5;
 /// Largest distance of a pad from its link's origin on the sole, m (a foot is ~0.2 m long).
 const PAD_MAX_OFFSET_M: f64 = 0.2;
 
+/// `|v| <= bound`; false for NaN (so a NaN is refused wherever this guards a value).
+fn within(v: f64, bound: f64) -> bool {
+    v.abs() <= bound
+}
+
 struct Validator<'a> {
     file: String,
     text: &'a str,
@@ -847,13 +852,13 @@ impl Validator<'_> {
                 ),
             );
         }
-        if let Some(v) = raw.position_m.iter().find(|v| !(v.abs() <= IMU_MAX_OFFSET_M)) {
+        if let Some(v) = raw.position_m.iter().find(|v| !within(**v, IMU_MAX_OFFSET_M)) {
             self.push(
                 key_at(self, "position_m"),
                 format!("imu.position_m: {v} m is not a finite offset within {IMU_MAX_OFFSET_M} m of the link"),
             );
         }
-        if let Some(v) = raw.mounting_rpy_deg.iter().find(|v| !(v.abs() <= 360.0)) {
+        if let Some(v) = raw.mounting_rpy_deg.iter().find(|v| !within(**v, 360.0)) {
             self.push(
                 key_at(self, "mounting_rpy_deg"),
                 format!("imu.mounting_rpy_deg: {v} is not a finite angle within [-360, 360] deg"),
@@ -934,7 +939,7 @@ impl Validator<'_> {
                 );
             }
             for s in &b.sensors {
-                if let Some(v) = s.position_m.iter().find(|v| !(v.abs() <= PAD_MAX_OFFSET_M)) {
+                if let Some(v) = s.position_m.iter().find(|v| !within(**v, PAD_MAX_OFFSET_M)) {
                     self.push(
                         key_at(self, &format!("name = \"{}\"", s.name)),
                         format!(

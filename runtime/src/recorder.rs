@@ -507,7 +507,7 @@ fn read_records(payload: &[u8], count: usize, out: &mut Vec<Record>) -> u64 {
         };
         seen += 1;
         match postcard::take_from_bytes::<Record>(rec) {
-            Ok((r, rest)) if rest.is_empty() => out.push(r),
+            Ok((r, [])) => out.push(r),
             _ => skipped += 1,
         }
         p += 2 + n;

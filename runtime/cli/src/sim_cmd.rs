@@ -60,10 +60,11 @@ impl WorldArgs {
     /// `--seconds` and `--period` each have their range; together they must give at
     /// least one control step, and a control period no shorter than the physics step.
     fn check_period(&self, seconds: f64, period: f64) -> anyhow::Result<()> {
-        if !(period >= self.physics_dt) {
+        // Both comparisons fail on NaN (the parsers refuse it before this).
+        if period.partial_cmp(&self.physics_dt).is_none_or(|o| o.is_lt()) {
             bail!("--period {period} s is shorter than --physics-dt {} s", self.physics_dt);
         }
-        if !(period <= seconds) {
+        if period.partial_cmp(&seconds).is_none_or(|o| o.is_gt()) {
             bail!("--period {period} s is longer than --seconds {seconds} s: no control step would run");
         }
         Ok(())

@@ -262,7 +262,8 @@ impl ReferenceMotion {
             return Err(bad(format!("frame {i}: {what}")));
         }
         let d = frames[frames.len() - 1].t_s;
-        if !(d <= MAX_DURATION_S) {
+        // Refused when longer, or NaN (frames are finite by now; the check stays whole).
+        if d.partial_cmp(&MAX_DURATION_S).is_none_or(|o| o.is_gt()) {
             let d = if d.abs() < 1e9 {
                 format!("{d}")
             } else {
