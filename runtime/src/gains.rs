@@ -72,6 +72,9 @@ impl GainProfile {
     }
 
     /// The phase in force at clip time `t_s` (times before 0 get the first phase).
+    ///
+    /// # Panics
+    /// On a profile with no phase (one that [`GainProfile::check_shape`] refuses).
     pub fn at(&self, t_s: f64) -> &GainPhase {
         let mut cur = &self.phases[0];
         for p in &self.phases[1..] {
@@ -87,8 +90,40 @@ impl GainProfile {
 
     /// Check the profile against the robot: at least one phase, the first at 0, times
     /// finite and strictly increasing, MX gains within 1..=[`MAX_P_GAIN`], and AX-12
-    /// entries 0.
+    /// entries 0 ([`GainProfile::validate_with`] on `marta.toml`'s gains).
     pub fn validate(&self, cfg: &RobotConfig) -> Result<(), GainError> {
+        let names: Vec<&str> = cfg.joint_names().collect();
+        self.validate_with(&configured_p_gains(cfg), &names)
+    }
+
+    /// [`GainProfile::validate`] where only the robot's configured P gains and joint
+    /// names are at hand (a policy contract): a joint configured 0 has no P gain (an AX-12)
+    /// and must stay 0; every other joint takes 1..=[`MAX_P_GAIN`].
+    pub fn validate_with(&self, configured: &[u8; JOINT_COUNT], joint_names: &[&str]) -> Result<(), GainError> {
+        self.check_shape()?;
+        for (k, ph) in self.phases.iter().enumerate() {
+            for (j, (&c, &p)) in configured.iter().zip(&ph.p_gain).enumerate() {
+                let what = if c == 0 && p != 0 {
+                    format!("P gain {p} on a servo without one (AX-12 compliance); must be 0")
+                } else if c != 0 && !(1..=MAX_P_GAIN).contains(&p) {
+                    format!("P gain {p} is outside 1..={MAX_P_GAIN}")
+                } else {
+                    continue;
+                };
+                return Err(GainError::Value {
+                    phase: k,
+                    name: ph.name.clone(),
+                    joint: joint_names.get(j).map_or_else(|| format!("#{j}"), |n| n.to_string()),
+                    what,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The checks that need no robot: at least one phase, the first at 0, start times
+    /// finite and strictly increasing.
+    pub fn check_shape(&self) -> Result<(), GainError> {
         let Some(first) = self.phases.first() else {
             return Err(GainError::Shape("no phase".into()));
         };
@@ -111,33 +146,16 @@ impl GainProfile {
                 )));
             }
         }
-        for (k, ph) in self.phases.iter().enumerate() {
-            for (j, joint) in cfg.joints.iter().enumerate() {
-                let p = ph.p_gain[j];
-                let bad = match joint.gains {
-                    ServoGains::Pid { .. } if p == 0 || p > MAX_P_GAIN => {
-                        Some(format!("P gain {p} is outside 1..={MAX_P_GAIN}"))
-                    }
-                    ServoGains::Compliance { .. } if p != 0 => {
-                        Some(format!("P gain {p} on a compliance servo (AX-12); must be 0"))
-                    }
-                    _ => None,
-                };
-                if let Some(what) = bad {
-                    return Err(GainError::Value {
-                        phase: k,
-                        name: ph.name.clone(),
-                        joint: joint.name.clone(),
-                        what,
-                    });
-                }
-            }
-        }
         Ok(())
+    }
+
+    /// Start time of the last phase, s (where the schedule stops changing).
+    pub fn last_change_s(&self) -> f64 {
+        self.phases.last().map_or(0.0, |p| p.from_s)
     }
 }
 
-/// The P gains of `marta.toml`, joint order (0 for compliance servos).
+/// The P gains of `marta.toml`, joint order (0 for compliance servos: no P gain).
 pub fn configured_p_gains(cfg: &RobotConfig) -> [u8; JOINT_COUNT] {
     let mut p = [0u8; JOINT_COUNT];
     for (j, joint) in cfg.joints.iter().enumerate() {

@@ -17,9 +17,15 @@
 //! instead of jumping back (thesis 4.5.2, "an offset position for the X and Y axes").
 //! The pose itself jumps from the last frame to the first at each cycle boundary (a kick
 //! is not a cyclic motion); inside a cycle every quantity is continuous.
+//!
+//! Servo stiffness: a reference may carry a [`GainProfile`] (the file's `"gains"` key,
+//! in clip time, MX P gain register units). A file without one means the gains of
+//! `marta.toml`: [`ReferenceMotion::gain_profile`] resolves either against the robot, and
+//! [`ReferenceMotion::check_robot`] validates a carried one.
 
 use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
+use marta_runtime::gains::GainProfile;
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -187,6 +193,8 @@ pub struct ReferenceMotion {
     frames: Vec<ReferenceFrame>,
     rates: Vec<Rates>,
     cycle_offset: Vector2<f64>,
+    /// The servo gain schedule the reference carries; `None` = the configured gains.
+    gains: Option<GainProfile>,
 }
 
 fn fd(a: f64, b: f64, dt: f64) -> f64 {
@@ -247,7 +255,48 @@ impl ReferenceMotion {
             frames,
             rates,
             cycle_offset,
+            gains: None,
         })
+    }
+
+    /// Give the reference a servo gain schedule (clip time), or take it away (`None`: the
+    /// configured gains). Refused if the schedule is malformed or a phase starts at or
+    /// after the clip's end (it would never be in force); the values are checked against
+    /// the robot by [`ReferenceMotion::check_robot`].
+    pub fn set_gains(&mut self, gains: Option<GainProfile>) -> Result<(), MotionError> {
+        if let Some(g) = &gains {
+            let bad = |message: String| MotionError::Retarget {
+                clip: self.meta.clip_id.clone(),
+                message,
+            };
+            g.check_shape().map_err(|e| bad(e.to_string()))?;
+            let d = self.duration_s();
+            if let Some(p) = g.phases.iter().find(|p| !(p.from_s < d)) {
+                return Err(bad(format!(
+                    "gain profile phase \"{}\" starts at {} s, at or after the clip's end ({d} s)",
+                    p.name, p.from_s
+                )));
+            }
+        }
+        self.gains = gains;
+        Ok(())
+    }
+
+    /// [`ReferenceMotion::set_gains`] by value, for building.
+    pub fn with_gains(mut self, gains: GainProfile) -> Result<Self, MotionError> {
+        self.set_gains(Some(gains))?;
+        Ok(self)
+    }
+
+    /// The gain schedule the reference carries (`None`: the configured gains).
+    pub fn gains(&self) -> Option<&GainProfile> {
+        self.gains.as_ref()
+    }
+
+    /// The gain schedule to run the clip with on `cfg`'s robot: the carried one, or one
+    /// phase at `marta.toml`'s gains. Check it first with [`ReferenceMotion::check_robot`].
+    pub fn gain_profile(&self, cfg: &RobotConfig) -> GainProfile {
+        self.gains.clone().unwrap_or_else(|| GainProfile::constant(cfg))
     }
 
     /// The frames.
@@ -361,6 +410,12 @@ impl ReferenceMotion {
                 ),
             });
         }
+        if let Some(g) = &self.gains {
+            g.validate(cfg).map_err(|e| MotionError::Mismatch {
+                clip: m.clip_id.clone(),
+                message: e.to_string(),
+            })?;
+        }
         Ok(())
     }
 
@@ -382,6 +437,7 @@ impl ReferenceMotion {
             duration_s: self.duration_s(),
             cycle_offset_m: [self.cycle_offset.x, self.cycle_offset.y],
             retarget: m.retarget.clone(),
+            gains: self.gains.clone(),
             frames: self
                 .frames
                 .iter()
@@ -470,7 +526,10 @@ impl ReferenceMotion {
             robot_config_fnv1a64: file.robot_config_fnv1a64,
             retarget: file.retarget,
         };
-        Self::new(meta, frames)
+        let mut r = Self::new(meta, frames)?;
+        r.set_gains(file.gains)
+            .map_err(|e| MotionError::format(what, e.to_string()))?;
+        Ok(r)
     }
 
     /// Read a JSON file.
@@ -516,6 +575,9 @@ struct File {
     duration_s: f64,
     cycle_offset_m: [f64; 2],
     retarget: RetargetInfo,
+    /// Absent: the configured gains.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    gains: Option<GainProfile>,
     frames: Vec<FileFrame>,
 }
 
@@ -613,6 +675,63 @@ mod tests {
         let r = toy();
         let back = ReferenceMotion::from_json(&r.to_json(), "toy.json").unwrap();
         assert_eq!(back, r);
+    }
+
+    fn robot() -> RobotConfig {
+        marta_config::load(marta_config::default_config_path()).unwrap()
+    }
+
+    /// `toy()` with the robot's joint names and a stiffened second phase.
+    fn toy_with_gains(cfg: &RobotConfig) -> (ReferenceMotion, GainProfile) {
+        let mut r = toy();
+        r.meta.joint_names = cfg.joint_names().map(str::to_string).collect();
+        let mut g = GainProfile::constant(cfg);
+        let mut stiff = g.phases[0].clone();
+        stiff.name = "single_support".into();
+        stiff.from_s = 0.1;
+        for p in stiff.p_gain.iter_mut().filter(|p| **p != 0) {
+            *p = 200;
+        }
+        g.phases.push(stiff);
+        (r, g)
+    }
+
+    #[test]
+    fn gains_round_trip_and_absent_means_configured() {
+        let cfg = robot();
+        let (r, g) = toy_with_gains(&cfg);
+        // No "gains" key: the configured gains, and the file keeps its old shape.
+        assert!(!r.to_json().contains("\"gains\""));
+        assert_eq!(r.gain_profile(&cfg), GainProfile::constant(&cfg));
+        let r = r.with_gains(g.clone()).unwrap();
+        r.check_robot(&cfg).unwrap();
+        let text = r.to_json();
+        assert!(text.contains("\"gains\""));
+        let back = ReferenceMotion::from_json(&text, "g.json").unwrap();
+        assert_eq!(back, r);
+        assert_eq!(back.gain_profile(&cfg), g);
+        assert_eq!(back.gain_profile(&cfg).at(0.2).p_gain[cfg.joint_index("LeftKneePitch").unwrap()], 200);
+    }
+
+    #[test]
+    fn bad_gains_are_refused_naming_phase_and_joint() {
+        let cfg = robot();
+        let (r, mut g) = toy_with_gains(&cfg);
+        // A phase after the clip's end (0.3 s) would never be in force.
+        g.phases[1].from_s = 0.3;
+        let e = r.clone().with_gains(g.clone()).unwrap_err().to_string();
+        assert!(e.contains("single_support") && e.contains("clip's end"), "{e}");
+        // Through the file, the error names the file.
+        let mut v: serde_json::Value = serde_json::from_str(&r.to_json()).unwrap();
+        v["gains"] = serde_json::to_value(&g).unwrap();
+        let e = ReferenceMotion::from_json(&v.to_string(), "g.json").unwrap_err().to_string();
+        assert!(e.starts_with("g.json: ") && e.contains("clip's end"), "{e}");
+        // A value the robot cannot take is refused by check_robot, naming the joint.
+        g.phases[1].from_s = 0.1;
+        g.phases[1].p_gain[cfg.joint_index("HeadPitch").unwrap()] = 40;
+        let r = r.with_gains(g).unwrap();
+        let e = r.check_robot(&cfg).unwrap_err().to_string();
+        assert!(e.contains("HeadPitch") && e.contains("single_support"), "{e}");
     }
 
     #[test]
