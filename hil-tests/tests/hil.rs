@@ -5,7 +5,10 @@
 //! 3. full read/write cycles through `DynamixelRobot` (`Robot` trait);
 //! 4. the robot stands for 10 s through the drivers;
 //! 5. every injected fault is detected and reported with bus and servo ID (virtual only);
-//! 6. the same on a Protocol 2.0 bus (virtual only: needs MX-64(2.0) firmware).
+//! 6. the same on a Protocol 2.0 bus (virtual only: needs MX-64(2.0) firmware);
+//! 7. P gains written while running through `Robot::write_gains` read back from every
+//!    MX-64 over the wire (AX-12s untouched); virtually also on 2.0 buses, and the
+//!    simulated servos' stiffness follows.
 
 use std::collections::BTreeSet;
 use std::sync::Arc;
@@ -13,13 +16,16 @@ use std::time::Duration;
 
 use marta_config::config::RobotConfig;
 use marta_config::config::ServoGains;
+use marta_config::servo::Protocol;
 use marta_hil_tests::{
     driver_options, imu_tilt_deg, scan_ids, scan_options, serial, shipped_config, virtual_options, Target,
 };
 use marta_runtime::boundary::{FaultKind, JointTargets, Robot, RobotError, SensorFrame};
 use marta_runtime::drivers::provision::{provision_bus, verify_bus};
+use marta_runtime::drivers::servo_bus::{p2_position_p_gain, ServoBus, POSITION_P_GAIN_V2};
 use marta_runtime::drivers::{DriverCause, DynamixelRobot};
-use marta_runtime::dynamixel::table::{ax12, mx64_v1, Variant};
+use marta_runtime::dynamixel::table::{ax12, mx64_v1, Register, Variant};
+use marta_runtime::gains::configured_p_gains;
 
 fn skip(what: &str) {
     eprintln!("skipped on hardware: {what} needs the virtual devices");
@@ -443,4 +449,109 @@ fn enable_false_reaches_every_servo_and_names_the_ones_it_cannot() {
     for (j, on) in c.torque_on.iter().enumerate() {
         assert!(!on, "{}", cfg.joints[j].name);
     }
+}
+
+/// The register a joint's P gain reads back from, and the value `p` (1.0 units) reads as;
+/// an AX-12's address-28 register (CW Compliance Slope) and its configured slope.
+fn gain_register(j: &marta_config::config::JointConfig, protocol: Protocol, p: u8) -> (&'static Register, i64) {
+    match (j.gains, protocol) {
+        (ServoGains::Compliance { slope, .. }, _) => (&ax12::CW_COMPLIANCE_SLOPE, i64::from(slope)),
+        (ServoGains::Pid { .. }, Protocol::V1) => (&mx64_v1::P_GAIN, i64::from(p)),
+        (ServoGains::Pid { .. }, Protocol::V2) => (&POSITION_P_GAIN_V2, i64::from(p2_position_p_gain(p))),
+    }
+}
+
+/// Read every joint's gain register of `t` over the wire (the drivers closed).
+fn read_gains(t: &Target) -> Vec<(usize, i64)> {
+    let cfg = t.cfg();
+    let mut out = Vec::new();
+    for (b, bus_cfg) in cfg.buses.iter().enumerate() {
+        let mut bus: ServoBus<_> = t.open_bus(b, driver_options().bus).expect("open bus");
+        for j in cfg.joints.iter().filter(|j| j.bus == b) {
+            let (reg, _) = gain_register(j, bus_cfg.protocol, 0);
+            let (got, _) = bus
+                .read_register(j.id, reg)
+                .unwrap_or_else(|e| panic!("bus {} servo {}: read {}: {e}", bus_cfg.name, j.id, reg.name));
+            out.push((j.index, got));
+        }
+    }
+    out
+}
+
+/// Write a schedule's phase through `DynamixelRobot` while it holds the neutral pose, then
+/// read every servo's gain register back over the wire and put the originals back. The
+/// phase: every MX-64 a little stiffer than configured, by a different amount per joint
+/// (so a servo answering for another would show), at most +8 (brief on hardware).
+fn gains_round_trip(t: &Target) {
+    let cfg = t.cfg().clone();
+    let before = read_gains(t);
+    let configured = configured_p_gains(&cfg);
+    let phase: [u8; marta_config::JOINT_COUNT] = std::array::from_fn(|j| {
+        if configured[j] == 0 {
+            0
+        } else {
+            configured[j] + 1 + (j % 8) as u8
+        }
+    });
+    let (mut robot, neutral) = start(&cfg);
+    run(&mut robot, 10, neutral);
+    robot.write_gains(&phase).expect("write gains");
+    let frame = run(&mut robot, 20, neutral);
+    assert!(frame.joints.status.iter().all(|s| s.ok()), "{:?}", frame.joints.status);
+    if let Some(d) = t.devices() {
+        // The simulated servos run the written gains (their stiffness), AX-12s none.
+        let s = d.snapshot();
+        assert_eq!(s.p_gain, phase, "simulated servos' P gains");
+    }
+    // A value no MX-64 takes is refused before anything is sent, naming bus and servo.
+    let knee = cfg.joint_index("LeftKneePitch").unwrap();
+    let mut bad = phase;
+    bad[knee] = 255;
+    let e = robot.write_gains(&bad).expect_err("P 255 refused");
+    assert_eq!(
+        (&*e.bus, e.servo, e.kind()),
+        (
+            cfg.buses[cfg.joints[knee].bus].name.as_str(),
+            Some(cfg.joints[knee].id),
+            FaultKind::Config
+        )
+    );
+    assert!(e.to_string().contains("P gain 255"), "{e}");
+    assert!(robot.shutdown().is_empty());
+    for (j, got) in read_gains(t) {
+        let joint = &cfg.joints[j];
+        let (reg, want) = gain_register(joint, cfg.buses[joint.bus].protocol, phase[j]);
+        assert_eq!(
+            got, want,
+            "{} (bus {}, servo {}): {}",
+            joint.name, cfg.buses[joint.bus].name, joint.id, reg.name
+        );
+    }
+    // Put the servos back as they were.
+    for (b, bus_cfg) in cfg.buses.iter().enumerate() {
+        let mut bus = t.open_bus(b, driver_options().bus).expect("open bus");
+        for &(j, value) in before.iter().filter(|(j, _)| cfg.joints[*j].bus == b) {
+            let (reg, _) = gain_register(&cfg.joints[j], bus_cfg.protocol, 0);
+            bus.write_register(cfg.joints[j].id, reg, value).expect("restore gain");
+        }
+    }
+}
+
+#[test]
+fn gains_written_while_running_read_back_from_every_servo() {
+    let _g = serial();
+    gains_round_trip(&Target::new());
+}
+
+#[test]
+fn gains_written_while_running_read_back_on_protocol_2_buses() {
+    let _g = serial();
+    if marta_hil_tests::hardware_config().is_some() {
+        skip("the Protocol 2.0 buses");
+        return;
+    }
+    gains_round_trip(&Target::virtual_with(
+        shipped_config(&["left_leg", "right_leg"]),
+        virtual_options(),
+    ));
 }

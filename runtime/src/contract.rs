@@ -28,7 +28,14 @@
 //! # Metadata (ONNX `metadata_props`)
 //!
 //! See [`Contract`]: version, observation layout, action mapping, control period,
-//! joint order, joint limits, robot hash, reference clip, start pose.
+//! joint order, joint limits, robot hash, reference clip, start pose, and the servo gain
+//! schedule (`marta.gain_profile`, the JSON of a [`GainProfile`] in the clip's time).
+//!
+//! The gain schedule came after version 1 without a bump: a file without the key means
+//! the configured gains of `marta.toml`, which is what every earlier policy was trained
+//! and run with, so no existing file changes meaning. A file with the key is checked
+//! against the robot on load ([`Contract::differences`]) and its schedule is what the
+//! deployed loop writes to the servos.
 
 use std::fmt::Write as _;
 
@@ -36,6 +43,7 @@ use marta_config::config::RobotConfig;
 use marta_config::{FOOT_SENSOR_COUNT, JOINT_COUNT};
 
 use crate::boundary::SensorFrame;
+use crate::gains::GainProfile;
 
 /// Version of this contract; bumped whenever the layout, scaling or mapping changes.
 pub const CONTRACT_VERSION: u32 = 1;
@@ -276,6 +284,11 @@ pub struct Contract {
     pub clip_duration_s: f64,
     /// Joint goal positions (rad) the loop ramps to before the policy starts.
     pub start_pose_rad: Vec<f64>,
+    /// The servo P gain schedule over the clip the policy was trained with (and the loop
+    /// writes); `None` (no key in the file): the configured gains. The robot's own
+    /// contract ([`Contract::for_robot`]) states its configured gains here, against which
+    /// a policy's schedule is checked.
+    pub gain_profile: Option<GainProfile>,
 }
 
 /// Metadata keys, without the `onnx.metadata_props.` prefix tract adds.
@@ -302,8 +315,10 @@ pub mod keys {
     pub const CLIP_DURATION: &str = "marta.clip_duration_s";
     /// Start pose.
     pub const START_POSE: &str = "marta.start_pose_rad";
+    /// Servo gain schedule (JSON of a `GainProfile`); absent: the configured gains.
+    pub const GAIN_PROFILE: &str = "marta.gain_profile";
     /// Every key, in order.
-    pub const ALL: [&str; 11] = [
+    pub const ALL: [&str; 12] = [
         VERSION,
         OBS_LAYOUT,
         ACTION_SIZE,
@@ -315,6 +330,7 @@ pub mod keys {
         REFERENCE_CLIP,
         CLIP_DURATION,
         START_POSE,
+        GAIN_PROFILE,
     ];
 }
 
@@ -334,7 +350,8 @@ pub fn robot_hash(cfg: &RobotConfig) -> String {
 }
 
 impl Contract {
-    /// The contract of a robot config for a control period and reference clip.
+    /// The contract of a robot config for a control period and reference clip, with the
+    /// configured gains as its gain schedule.
     pub fn for_robot(
         cfg: &RobotConfig,
         control_period_s: f64,
@@ -354,7 +371,14 @@ impl Contract {
             reference_clip: reference_clip.to_string(),
             clip_duration_s,
             start_pose_rad: start_pose_rad.to_vec(),
+            gain_profile: Some(GainProfile::constant(cfg)),
         }
+    }
+
+    /// The schedule the loop runs this (a policy's) contract with on `cfg`'s robot: its
+    /// own, or the configured gains when it carries none.
+    pub fn gains_for(&self, cfg: &RobotConfig) -> GainProfile {
+        self.gain_profile.clone().unwrap_or_else(|| GainProfile::constant(cfg))
     }
 
     /// The contract the robot `cfg` expects, at `control_period_s`, of a policy file whose
@@ -381,7 +405,7 @@ impl Contract {
             .map(|[a, b]| format!("{a:.6}:{b:.6}"))
             .collect();
         let pose: Vec<String> = self.start_pose_rad.iter().map(|v| format!("{v:.6}")).collect();
-        vec![
+        let mut md = vec![
             (keys::VERSION.into(), self.version.to_string()),
             (keys::OBS_LAYOUT.into(), self.obs_layout.clone()),
             (keys::ACTION_SIZE.into(), self.action_size.to_string()),
@@ -393,7 +417,14 @@ impl Contract {
             (keys::REFERENCE_CLIP.into(), self.reference_clip.clone()),
             (keys::CLIP_DURATION.into(), format!("{}", self.clip_duration_s)),
             (keys::START_POSE.into(), pose.join(",")),
-        ]
+        ];
+        if let Some(g) = &self.gain_profile {
+            md.push((
+                keys::GAIN_PROFILE.into(),
+                serde_json::to_string(g).expect("a gain profile serialises"),
+            ));
+        }
+        md
     }
 
     /// Parse from metadata; `get(key)` returns the value of a key.
@@ -446,6 +477,13 @@ impl Contract {
             reference_clip: get(keys::REFERENCE_CLIP).unwrap_or_default(),
             clip_duration_s: get(keys::CLIP_DURATION).and_then(|v| v.parse().ok()).unwrap_or(0.0),
             start_pose_rad: list(keys::START_POSE)?,
+            gain_profile: match get(keys::GAIN_PROFILE) {
+                None => None,
+                Some(v) => Some(serde_json::from_str(&v).map_err(|e| ContractError::Malformed {
+                    key: format!("{} ({e})", keys::GAIN_PROFILE),
+                    value: v,
+                })?),
+            },
         })
     }
 
@@ -529,7 +567,32 @@ impl Contract {
                 self.start_pose_rad.len()
             ));
         }
+        if let Some(g) = &self.gain_profile {
+            d.extend(self.gain_differences(g, robot));
+        }
         d
+    }
+
+    /// What is wrong with the policy's gain schedule `g` on the robot of `robot`: values
+    /// the servos cannot take, or a phase that starts after the clip.
+    fn gain_differences(&self, g: &GainProfile, robot: &Contract) -> Option<String> {
+        let Some(configured) = robot.gain_profile.as_ref().and_then(|r| r.phases.first()) else {
+            return Some("gain profile: the robot's contract states no configured gains to check it against".into());
+        };
+        let names: Vec<&str> = robot.joint_order.iter().map(String::as_str).collect();
+        if let Err(e) = g.validate_with(&configured.p_gain, &names) {
+            return Some(e.to_string());
+        }
+        let d = self.clip_duration_s;
+        g.phases
+            .iter()
+            .find(|p| d > 0.0 && !(p.from_s.is_finite() && p.from_s < d))
+            .map(|p| {
+                format!(
+                    "gain profile phase \"{}\" starts at {} s, at or after the clip's end ({d} s)",
+                    p.name, p.from_s
+                )
+            })
     }
 }
 
@@ -663,5 +726,56 @@ mod tests {
             missing.unwrap_err(),
             ContractError::Missing(keys::JOINT_ORDER.to_string())
         );
+    }
+
+    #[test]
+    fn gain_profile_round_trips_and_is_checked_against_the_robot() {
+        let c = cfg();
+        let robot = Contract::for_robot(&c, 0.02, "kick", 1.5, &c.neutral_pose());
+        assert_eq!(robot.gain_profile, Some(GainProfile::constant(&c)));
+        let mut policy = robot.clone();
+        let mut stiff = GainProfile::constant(&c).phases[0].clone();
+        stiff.name = "single_support".into();
+        stiff.from_s = 0.5;
+        let knee = c.joint_index("RightKneePitch").unwrap();
+        stiff.p_gain[knee] = 254;
+        policy.gain_profile.as_mut().unwrap().phases.push(stiff);
+        let md = policy.to_metadata();
+        let get = |md: &[(String, String)], k: &str| md.iter().find(|(a, _)| a == k).map(|(_, v)| v.clone());
+        let back = Contract::from_metadata(|k| get(&md, k)).unwrap();
+        assert_eq!(back.gain_profile, policy.gain_profile);
+        assert!(back.differences(&robot).is_empty(), "{:?}", back.differences(&robot));
+        assert_eq!(back.gains_for(&c).at(0.6).p_gain[knee], 254);
+
+        // A file from before gain schedules: no key, the configured gains.
+        let old = Contract::from_metadata(|k| if k == keys::GAIN_PROFILE { None } else { get(&md, k) }).unwrap();
+        assert_eq!(old.gain_profile, None);
+        assert!(old.differences(&robot).is_empty());
+        assert_eq!(old.gains_for(&c), GainProfile::constant(&c));
+
+        // Values the servos cannot take, and a phase after the clip, are refused by name.
+        let mut bad = back.clone();
+        let head = c.joint_index("HeadPitch").unwrap();
+        bad.gain_profile.as_mut().unwrap().phases[1].p_gain[head] = 10;
+        let d = bad.differences(&robot);
+        assert!(
+            d.len() == 1 && d[0].contains("HeadPitch") && d[0].contains("single_support"),
+            "{d:?}"
+        );
+        let mut late = back.clone();
+        late.gain_profile.as_mut().unwrap().phases[1].from_s = 1.5;
+        let d = late.differences(&robot);
+        assert!(d.len() == 1 && d[0].contains("clip's end"), "{d:?}");
+
+        // Malformed JSON: a metadata error naming the key.
+        let e = Contract::from_metadata(|k| {
+            if k == keys::GAIN_PROFILE {
+                Some("{\"phases\": 3}".into())
+            } else {
+                get(&md, k)
+            }
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains(keys::GAIN_PROFILE), "{e}");
     }
 }

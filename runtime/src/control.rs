@@ -13,6 +13,13 @@
 //! on the robot's clock, so there is no drift; a cycle that ends after the next deadline
 //! is an overrun, counted and flagged in the log, and the loop goes on at the next
 //! deadline still ahead.
+//!
+//! Servo gains: the policy's contract carries a gain schedule over the clip (or none: the
+//! configured gains). Each policy cycle writes, just before the targets, the phase in
+//! force at the cycle's clip time (the time the phase input is taken at, wrapping with
+//! it, as the training environment does); the ramp and the hold run the configured gains.
+//! A [`GainWriter`] writes only on a change ([`Robot::write_gains`]), so a run makes one
+//! write at the start plus one per phase change ([`LoopReport::gain_writes`]).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -23,6 +30,7 @@ use serde::Serialize;
 
 use crate::boundary::{JointTargets, Robot, SensorFrame};
 use crate::contract::{ActionMap, ObservationBuilder, ACTION_SIZE, OBS_SIZE};
+use crate::gains::GainWriter;
 use crate::policy::{Policy, PolicyError};
 use crate::recorder::{Record, Recorder};
 use crate::safety::{flags, min_jerk, Guard};
@@ -187,6 +195,9 @@ pub struct LoopReport {
     pub torque_off_at_end: bool,
     /// Records the recorder dropped (ring full).
     pub log_dropped: u64,
+    /// P gain writes ([`Robot::write_gains`]): the configured gains at the start, each
+    /// change of the policy's gain schedule, the configured gains again for the hold.
+    pub gain_writes: u64,
 }
 
 /// Why a run ended in an error (after the safe stop was attempted).
@@ -208,6 +219,7 @@ pub struct ControlLoop<'a> {
     builder: ObservationBuilder,
     map: ActionMap,
     guard: Guard,
+    gains: GainWriter,
     lc: LoopConfig,
     frame: SensorFrame,
     obs: [f32; OBS_SIZE],
@@ -242,6 +254,7 @@ impl<'a> ControlLoop<'a> {
         let backend = policy.backend().to_string();
         ControlLoop {
             map: ActionMap::new(cfg),
+            gains: GainWriter::new(policy.contract().gains_for(cfg), cfg),
             cfg,
             policy,
             recorder,
@@ -275,6 +288,7 @@ impl<'a> ControlLoop<'a> {
                 torque_enabled: false,
                 torque_off_at_end: false,
                 log_dropped: 0,
+                gain_writes: 0,
             },
             wall_t0: Instant::now(),
             last_wake: None,
@@ -334,6 +348,7 @@ impl<'a> ControlLoop<'a> {
                 self.report.ended_by = "fault";
                 return Ok(());
             }
+            self.write_gains(robot, None)?;
             self.write_targets(robot)?;
             self.report.ramp_cycles += 1;
             self.log(f | self.dry_flag(), [0; 6], 0.0, 0);
@@ -380,6 +395,7 @@ impl<'a> ControlLoop<'a> {
 
             // write
             let t4 = Instant::now();
+            self.write_gains(robot, Some(self.clip_time(self.k - t_policy0)))?;
             self.write_targets(robot)?;
             t[4] = ns_since(t4);
 
@@ -421,6 +437,7 @@ impl<'a> ControlLoop<'a> {
         for _ in 0..n {
             self.wait_next(robot)?;
             robot.read(&mut self.frame).map_err(LoopError::Robot)?;
+            self.write_gains(robot, None)?;
             self.write_targets(robot)?;
             self.report.hold_cycles += 1;
             self.log(flags::HOLD | self.dry_flag(), [0; 6], 0.0, 0);
@@ -445,6 +462,17 @@ impl<'a> ControlLoop<'a> {
                 position_rad: self.proposed,
             })
             .map_err(LoopError::Robot)
+    }
+
+    /// The gains for clip time `clip_t_s` (`None`: the configured gains), written only
+    /// when they change.
+    fn write_gains<R: Robot>(&mut self, robot: &mut R, clip_t_s: Option<f64>) -> Result<(), LoopError<R::Error>> {
+        if self.lc.dry_run {
+            return Ok(());
+        }
+        self.gains.apply(robot, clip_t_s).map_err(LoopError::Robot)?;
+        self.report.gain_writes = self.gains.writes();
+        Ok(())
     }
 
     fn deadline(&self, k: u64) -> u64 {
@@ -478,6 +506,16 @@ impl<'a> ControlLoop<'a> {
             return Ok(now.saturating_duration_since(wall_deadline).as_nanos() as u64);
         }
         Ok(0)
+    }
+
+    /// Time in the clip of policy cycle `k_policy`, s: the time the phase input is
+    /// taken at, wrapping over the clip the same way (0 without a clip).
+    fn clip_time(&self, k_policy: u64) -> f64 {
+        if self.lc.clip_duration_s <= 0.0 {
+            return 0.0;
+        }
+        let t = k_policy as f64 * self.lc.period_ns as f64 * 1e-9;
+        (t / self.lc.clip_duration_s).fract() * self.lc.clip_duration_s
     }
 
     fn phase(&self, k_policy: u64) -> f32 {

@@ -17,6 +17,8 @@ use marta_config::config::{RobotConfig, ServoGains};
 use marta_config::JOINT_COUNT;
 use serde::{Deserialize, Serialize};
 
+use crate::boundary::Robot;
+
 /// Largest P gain register value of an MX-series servo (Protocol 1.0, address 28).
 pub const MAX_P_GAIN: u8 = 254;
 
@@ -152,6 +154,69 @@ impl GainProfile {
     /// Start time of the last phase, s (where the schedule stops changing).
     pub fn last_change_s(&self) -> f64 {
         self.phases.last().map_or(0.0, |p| p.from_s)
+    }
+}
+
+/// Writes a [`GainProfile`] to a robot as a run goes: the phase in force at each clip
+/// time, or the configured gains outside the clip (ramp, return, hold), through
+/// [`Robot::write_gains`] only when they change. One mechanism for the deployed loop, the
+/// training environment and the open-loop replay, so all three run the same gains at the
+/// same clip times. No allocation after [`GainWriter::new`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct GainWriter {
+    profile: GainProfile,
+    configured: [u8; JOINT_COUNT],
+    last: Option<[u8; JOINT_COUNT]>,
+    writes: u64,
+}
+
+impl GainWriter {
+    /// A writer of `profile` (validated against `cfg` by the caller) on `cfg`'s robot. Nothing
+    /// is assumed written: the first [`GainWriter::apply`] writes.
+    pub fn new(profile: GainProfile, cfg: &RobotConfig) -> Self {
+        GainWriter {
+            profile,
+            configured: configured_p_gains(cfg),
+            last: None,
+            writes: 0,
+        }
+    }
+
+    /// The schedule.
+    pub fn profile(&self) -> &GainProfile {
+        &self.profile
+    }
+
+    /// The gains for clip time `clip_t_s` (`None`: outside the clip, the configured gains).
+    pub fn gains_at(&self, clip_t_s: Option<f64>) -> &[u8; JOINT_COUNT] {
+        match clip_t_s {
+            Some(t) => &self.profile.at(t).p_gain,
+            None => &self.configured,
+        }
+    }
+
+    /// Write the gains for `clip_t_s` (see [`GainWriter::gains_at`]) if they differ from
+    /// the last written; returns whether it wrote. A failed write is retried next call.
+    pub fn apply<R: Robot + ?Sized>(&mut self, robot: &mut R, clip_t_s: Option<f64>) -> Result<bool, R::Error> {
+        let want = *self.gains_at(clip_t_s);
+        if self.last == Some(want) {
+            return Ok(false);
+        }
+        robot.write_gains(&want)?;
+        self.last = Some(want);
+        self.writes += 1;
+        Ok(true)
+    }
+
+    /// Forget what was written (the servos were reset or power-cycled): the next
+    /// [`GainWriter::apply`] writes again.
+    pub fn forget(&mut self) {
+        self.last = None;
+    }
+
+    /// Writes made so far.
+    pub fn writes(&self) -> u64 {
+        self.writes
     }
 }
 

@@ -185,15 +185,28 @@ fn read_and_write_allocate_nothing() {
         robot.write(&targets).unwrap();
         robot.read(&mut frame).unwrap();
     }
+    // A gain schedule's two phases, switched every 20 cycles (write_gains on a change).
+    let configured = marta_runtime::gains::configured_p_gains(&cfg);
+    let stiff = configured.map(|p| if p == 0 { 0 } else { 200 });
+    robot.write_gains(&stiff).unwrap();
     ALLOCATIONS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);
     for k in 0..200 {
         targets.position_rad[3] = 0.001 * (k % 50) as f32;
+        if k % 20 == 0 {
+            robot
+                .write_gains(if k % 40 == 0 { &configured } else { &stiff })
+                .unwrap();
+        }
         robot.write(&targets).unwrap();
         robot.read(&mut frame).unwrap();
     }
     COUNTING.store(false, Ordering::SeqCst);
-    assert_eq!(ALLOCATIONS.load(Ordering::SeqCst), 0, "allocations during 200 cycles");
+    assert_eq!(
+        ALLOCATIONS.load(Ordering::SeqCst),
+        0,
+        "allocations during 200 cycles with 10 gain writes"
+    );
     // The cycles did run: every servo fresh, the goal written came back.
     assert!(
         frame.joints.status.iter().all(|s| !s.stale),

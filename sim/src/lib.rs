@@ -39,6 +39,14 @@ pub enum SimError {
         /// What was non-finite.
         what: String,
     },
+    /// A servo command the simulated servo refuses (a P gain outside 1..=254).
+    #[error("joint {joint}: P gain {p_gain} is outside 1..={max}", max = marta_runtime::gains::MAX_P_GAIN)]
+    InvalidGain {
+        /// The joint's name.
+        joint: String,
+        /// The value.
+        p_gain: u8,
+    },
 }
 
 impl RobotError for SimError {
@@ -46,6 +54,7 @@ impl RobotError for SimError {
         match self {
             SimError::Model(_) => FaultKind::Config,
             SimError::Diverged { .. } => FaultKind::Simulation,
+            SimError::InvalidGain { .. } => FaultKind::Config,
         }
     }
 }

@@ -788,6 +788,25 @@ impl Robot for SimRobot {
         Ok(())
     }
 
+    /// Applied at once (a register write takes effect on the servo's next tick; the
+    /// goals' optional one-cycle latency models the loop's write order, not the servo).
+    fn write_gains(&mut self, p_gain: &[u8; JOINT_COUNT]) -> Result<(), SimError> {
+        // All or nothing: check every value before changing any servo.
+        for (s, &p) in self.servos.iter().zip(p_gain) {
+            if s.p_gain().is_some() && !(1..=marta_runtime::gains::MAX_P_GAIN).contains(&p) {
+                return Err(SimError::InvalidGain {
+                    joint: s.joint().name.clone(),
+                    p_gain: p,
+                });
+            }
+        }
+        for (s, &p) in self.servos.iter_mut().zip(p_gain) {
+            // false for a compliance servo (AX-12): skipped.
+            s.set_p_gain(p);
+        }
+        Ok(())
+    }
+
     fn now_ns(&self) -> u64 {
         self.steps * self.dt_ns
     }
@@ -811,5 +830,58 @@ impl Robot for SimRobot {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use marta_runtime::boundary::{FaultKind, RobotError};
+    use marta_runtime::gains::configured_p_gains;
+
+    #[test]
+    fn a_p_gain_write_stiffens_the_servos_and_a_bad_one_changes_nothing() {
+        let cfg = Arc::new(marta_config::load(marta_config::default_config_path()).unwrap());
+        let mut r = SimRobot::new(cfg.clone(), SimConfig::noiseless()).unwrap();
+        // The left arm held forward, near horizontal: gravity loads the shoulder.
+        let shoulder = cfg.joint_index("LeftShoulderPitch").unwrap();
+        let mut goal = JointTargets::from_pose(&cfg.neutral_pose());
+        goal.position_rad[shoulder] = 80f32.to_radians();
+        // Twice: the first may be held for the configured command latency.
+        r.write(&goal).unwrap();
+        r.write(&goal).unwrap();
+        r.enable(true).unwrap();
+        let sag = |r: &SimRobot| (r.joint_state(shoulder).angle - r.servo(shoulder).goal_rad()).abs();
+        r.sleep_until_ns(1_500_000_000).unwrap();
+        let soft = sag(&r);
+        let mut p = configured_p_gains(&cfg);
+        assert_eq!(p[shoulder], 32);
+        p[shoulder] = 254;
+        r.write_gains(&p).unwrap();
+        r.sleep_until_ns(2_500_000_000).unwrap();
+        let stiff = sag(&r);
+        assert!(
+            stiff < 0.3 * soft,
+            "the shoulder sags {:.3} deg at P = 254, {:.3} deg at P = 32",
+            stiff.to_degrees(),
+            soft.to_degrees()
+        );
+        let knee = cfg.joint_index("LeftKneePitch").unwrap();
+        let neck = cfg.joint_index("NeckYaw").unwrap();
+        assert_eq!(r.servo(shoulder).p_gain(), Some(254));
+        // An AX-12 entry is skipped (no P gain).
+        p[neck] = 99;
+        r.write_gains(&p).unwrap();
+        assert_eq!(r.servo(neck).p_gain(), None);
+        // 0 on an MX-64: refused by name, nothing changed (not even the valid entries).
+        p[knee] = 0;
+        p[0] = 100;
+        let e = r.write_gains(&p).unwrap_err();
+        assert!(
+            e.to_string().contains("LeftKneePitch") && e.to_string().contains("P gain 0"),
+            "{e}"
+        );
+        assert_eq!(e.kind(), FaultKind::Config);
+        assert_eq!((r.servo(knee).p_gain(), r.servo(0).p_gain()), (Some(64), Some(64)));
     }
 }

@@ -334,3 +334,58 @@ fn the_critic_sees_the_com_velocity() {
     }
     assert!(v.norm() > 1e-4, "the robot moves after an RSI start");
 }
+
+/// A reference's gain schedule (the left knee at P = 200 from 0.21 s to 0.43 s) is in force
+/// on the simulated servo at the clip time of each step's observation, as the deployed loop
+/// writes it: one write per reset, one per change.
+#[test]
+fn the_references_gain_schedule_follows_the_clip_time_of_each_step() {
+    use marta_runtime::gains::GainProfile;
+    let (cfg, reference) = setup();
+    let knee = cfg.joint_index("LeftKneePitch").unwrap();
+    let mut g = GainProfile::constant(&cfg);
+    let mut stiff = g.phases[0].clone();
+    stiff.name = "single_support".into();
+    stiff.from_s = 0.21;
+    stiff.p_gain[knee] = 200;
+    let mut back = g.phases[0].clone();
+    back.name = "double_support".into();
+    back.from_s = 0.43;
+    g.phases.extend([stiff, back]);
+    let mut r = (*reference).clone();
+    r.set_gains(Some(g.clone())).unwrap();
+    // Standing at phase 0 with neutral targets, so the episode outlasts the schedule.
+    let ec = EnvConfig {
+        neutral_start_prob: 1.0,
+        ..EnvConfig::default()
+    };
+    let mut env = KickEnv::new(cfg.clone(), Arc::new(r), ec).unwrap();
+    let (mut actor, mut critic) = ([0f32; OBS_SIZE], [0f32; CRITIC_SIZE]);
+    env.reset_into(Some(3), &mut actor, &mut critic);
+    assert_eq!(env.robot().servo(knee).p_gain(), Some(64));
+    let w0 = env.gain_writes();
+    let mut a = [0f32; ACTION_SIZE];
+    ActionMap::new(&cfg).to_action(&cfg.neutral_pose().map(|v| v as f32), &mut a);
+    let period = env.control_period_s();
+    let mut stiff_steps = 0;
+    for k in 0..(0.6 / period).ceil() as u64 {
+        let t = k as f64 * period;
+        let info = env.step_into(&a, &mut actor, &mut critic);
+        assert!(!info.terminated, "fell at {t} s");
+        let want = g.at(t).p_gain[knee];
+        assert_eq!(
+            env.robot().servo(knee).p_gain(),
+            Some(want),
+            "step {k} (clip time {t} s)"
+        );
+        stiff_steps += u32::from(want == 200);
+    }
+    assert!(stiff_steps >= 2, "{stiff_steps} steps in the stiff phase");
+    assert_eq!(env.gain_writes() - w0, 2, "stiffened, then relaxed");
+    // A reset puts the first phase back (the servos were rebuilt at the configured gains).
+    env.reset_into(Some(4), &mut actor, &mut critic);
+    assert_eq!(
+        (env.robot().servo(knee).p_gain(), env.gain_writes() - w0),
+        (Some(64), 3)
+    );
+}

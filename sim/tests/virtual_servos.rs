@@ -159,3 +159,45 @@ fn protocol_2_control_table_rules() {
     assert!(!bus.read_u32(14, 132).unwrap().alert);
     d.stop();
 }
+
+/// Wait (up to 2 s) for the physics thread to apply a P gain command to joint `j`.
+fn sim_p_gain(d: &VirtualRobot, j: usize, want: u8) -> u8 {
+    let until = std::time::Instant::now() + Duration::from_secs(2);
+    loop {
+        let p = d.snapshot().p_gain[j];
+        if p == want || std::time::Instant::now() > until {
+            return p;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+#[test]
+fn p_gain_writes_reach_the_simulated_servo_and_read_back() {
+    let d = devices(&["left_leg"]);
+    let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+    let j = |name: &str| cfg.joint_index(name).unwrap();
+    // 1.0 MX-64 (servo 31): P Gain at 28, one byte; a SYNC_WRITE like the driver's.
+    let mut v1bus = v1::Bus::with_config(port(&d, "upper_body"), 1_000_000, fast());
+    let shoulder = j("LeftShoulderPitch");
+    assert_eq!(cfg.joints[shoulder].id, 31);
+    assert_eq!(d.snapshot().p_gain[shoulder], 32, "marta.toml's gain before any write");
+    v1bus.sync_write(28, 1, [(31u8, &[150u8][..])]).unwrap();
+    assert_eq!(v1bus.read_u8(31, 28).unwrap().data, 150);
+    assert_eq!(sim_p_gain(&d, shoulder, 150), 150);
+    // Out of range (0..=254): refused, nothing changes.
+    assert!(v1bus.write_u8(31, 28, 255).is_err());
+    assert_eq!(v1bus.read_u8(31, 28).unwrap().data, 150);
+    // AX-12 (servo 41): address 28 is its CW Compliance Slope, not a P gain.
+    let neck = j("NeckYaw");
+    v1bus.write_u8(41, 28, 64).unwrap();
+    assert_eq!(d.snapshot().p_gain[neck], 0);
+    // 2.0 MX-64 (servo 13): Position P Gain at 84, two bytes, 16 x P.
+    let mut v2bus = v2_bus::Bus::with_config(port(&d, "left_leg"), 1_000_000, fast());
+    let pitch = j("LeftPelvisPitch");
+    assert_eq!(cfg.joints[pitch].id, 13);
+    v2bus.sync_write(84, 2, [(13u8, &3200u16.to_le_bytes()[..])]).unwrap();
+    assert_eq!(v2bus.read_u16(13, 84).unwrap().data, 3200);
+    assert_eq!(sim_p_gain(&d, pitch, 200), 200);
+    d.stop();
+}

@@ -63,6 +63,9 @@ struct Probe {
     push_at: Option<u64>,
     enables: Vec<bool>,
     writes: u64,
+    gain_writes: u64,
+    last_gains: Option<[u8; marta_config::JOINT_COUNT]>,
+    peak_gains: [u8; marta_config::JOINT_COUNT],
     counting: bool,
 }
 
@@ -75,6 +78,9 @@ impl Probe {
             push_at: None,
             enables: Vec::new(),
             writes: 0,
+            gain_writes: 0,
+            last_gains: None,
+            peak_gains: [0; marta_config::JOINT_COUNT],
             counting: false,
         }
     }
@@ -94,6 +100,14 @@ impl Robot for Probe {
     fn write(&mut self, t: &JointTargets) -> Result<(), SimError> {
         self.writes += 1;
         self.inside(|s| s.write(t))
+    }
+    fn write_gains(&mut self, p: &[u8; marta_config::JOINT_COUNT]) -> Result<(), SimError> {
+        self.gain_writes += 1;
+        self.last_gains = Some(*p);
+        for (peak, &v) in self.peak_gains.iter_mut().zip(p) {
+            *peak = (*peak).max(v);
+        }
+        self.inside(|s| s.write_gains(p))
     }
     fn enable(&mut self, on: bool) -> Result<(), SimError> {
         ARMED.with(|a| a.set(false));
@@ -232,6 +246,41 @@ fn the_shipped_kick_runs_its_clip_without_allocating_per_cycle() {
         LAST_SIZE.load(Ordering::Relaxed),
         LAST_AT.load(Ordering::Relaxed)
     );
+}
+
+/// A policy whose contract carries a gain schedule (`stiff_hold.onnx`: the legs at P = 160
+/// from 0.4 s to 1.0 s of its 1.5 s clip): the loop writes the configured gains for the
+/// ramp, each change of the schedule over two passes of the clip, and ends on the
+/// configured gains for the hold; the simulated servos run the stiff phase; no allocation.
+#[test]
+fn the_contracts_gain_schedule_is_written_on_each_change_only() {
+    let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+    let configured = marta_runtime::gains::configured_p_gains(&cfg);
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let r = run("stiff_hold.onnx", 3.0, false, None, 10);
+    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    assert_eq!(r.report.ended_by, "duration");
+    // Ramp: configured. Clip 1: 0.4 s stiff, 1.0 s configured. Clip 2 (wraps at 1.5 s, still
+    // configured): 1.9 s stiff, 2.5 s configured. Hold: configured, already written.
+    assert_eq!(r.report.gain_writes, 5);
+    assert_eq!(r.probe.gain_writes, 5);
+    assert_eq!(r.probe.last_gains, Some(configured));
+    let knee = cfg.joint_index("LeftKneePitch").unwrap();
+    let toe = cfg.joint_index("LeftFingersPitch").unwrap();
+    assert_eq!((r.probe.peak_gains[knee], r.probe.peak_gains[toe]), (160, 32));
+    assert_eq!(
+        r.probe.sim.servo(knee).p_gain(),
+        Some(64),
+        "back to the configured gain"
+    );
+    assert!(r.probe.sim.link_pose(0).translation.z > 0.5, "fell");
+    assert_eq!(allocations, 0, "{allocations} allocations after warm-up");
+    // An old file (no schedule) runs the configured gains: one write, at the start.
+    let r = run("hold.onnx", 1.0, false, None, u64::MAX);
+    assert_eq!((r.report.gain_writes, r.probe.last_gains), (1, Some(configured)));
+    // A dry run writes no gains either.
+    let r = run("stiff_hold.onnx", 1.0, true, None, u64::MAX);
+    assert_eq!((r.report.gain_writes, r.probe.gain_writes), (0, 0));
 }
 
 #[test]

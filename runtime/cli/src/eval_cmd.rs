@@ -197,6 +197,10 @@ impl Robot for Recording<'_> {
         self.robot.enable(on)
     }
 
+    fn write_gains(&mut self, p_gain: &[u8; marta_config::JOINT_COUNT]) -> Result<(), SimError> {
+        self.robot.write_gains(p_gain)
+    }
+
     fn now_ns(&self) -> u64 {
         self.robot.now_ns()
     }

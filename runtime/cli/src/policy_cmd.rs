@@ -113,6 +113,8 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
                 let start: [f64; marta_config::JOINT_COUNT] =
                     std::array::from_fn(|j| q0[j].clamp(cfg.joints[j].min_rad, cfg.joints[j].max_rad));
                 c = Contract::for_robot(&cfg, 1.0 / a.rate, &r.meta.clip_id, r.duration_s(), &start);
+                // The schedule the reference carries (or the configured gains), checked above.
+                c.gain_profile = Some(r.gain_profile(&cfg));
             }
             let metadata: serde_json::Map<String, serde_json::Value> = c
                 .to_metadata()

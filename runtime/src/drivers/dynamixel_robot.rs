@@ -5,6 +5,9 @@
 //! open:   one worker thread per bus (started once), UM7 and foot-board reader threads
 //! write:  targets -> ticks (direction, zero offset, clamped to the joint limits)
 //!         -> every worker in parallel: one SYNC_WRITE of Goal Position
+//! write_gains: P gains (1.0 register units, see crate::gains) checked, then every worker
+//!         in parallel: one SYNC_WRITE of the MX-64s' P Gain (1.0: 28, 1 byte) or
+//!         Position P Gain (2.0: 84, 2 bytes, 16 x P); AX-12s skipped
 //! read:   every worker in parallel:
 //!           1.0  BULK_READ  36..41 (position, speed, load) of the healthy MX-64s
 //!                READ       36..41 of each AX-12 (the AX-12 has no bulk read)
@@ -51,6 +54,7 @@ use crate::dynamixel::table::{mx64_v1, mx64_v2, Register, Variant};
 use crate::dynamixel::v1::{BulkReadRequest, BusConfig, StatusError};
 use crate::dynamixel::ErrorKind;
 use crate::foot_board::FootBoardReader;
+use crate::gains::MAX_P_GAIN;
 
 /// Options of a [`DynamixelRobot`].
 #[derive(Debug, Clone)]
@@ -111,6 +115,11 @@ impl ServoInfo {
         }
     }
 
+    /// An MX-64 (either protocol): it has a position P gain the loop may change.
+    fn has_p_gain(&self) -> bool {
+        self.codec.variant.model() == ServoModel::Mx64
+    }
+
     fn torque_enable(&self) -> &'static Register {
         match self.codec.variant {
             Variant::Mx64V2 => &mx64_v2::TORQUE_ENABLE,
@@ -124,6 +133,7 @@ impl ServoInfo {
 enum Op {
     Read,
     Write,
+    Gains,
     Enable(bool),
     Quit,
 }
@@ -144,6 +154,8 @@ struct Slot {
     done: u64,
     op: Op,
     goals: [i32; JOINT_COUNT],
+    /// P gain per servo of the worker (1.0 register units), for [`Op::Gains`].
+    p_gains: [u8; JOINT_COUNT],
     readings: [Reading; JOINT_COUNT],
     errors: [Option<DriverError>; JOINT_COUNT],
     bus_error: Option<DriverError>,
@@ -249,6 +261,7 @@ impl DynamixelRobot {
                     done: 0,
                     op: Op::Read,
                     goals: [0; JOINT_COUNT],
+                    p_gains: [0; JOINT_COUNT],
                     readings: [Reading {
                         status: DeviceStatus {
                             stale: true,
@@ -496,6 +509,32 @@ impl Robot for DynamixelRobot {
         })
     }
 
+    /// A value outside 1..=254 for an MX-64 is refused before any bus is touched, naming
+    /// the bus and servo; a whole bus's failure is returned as for [`Robot::write`].
+    fn write_gains(&mut self, p_gain: &[u8; JOINT_COUNT]) -> Result<(), DriverError> {
+        // All or nothing: refuse before any bus is touched.
+        for worker in &self.workers {
+            for s in worker.servos.iter().filter(|s| s.has_p_gain()) {
+                let p = p_gain[s.joint];
+                if !(1..=MAX_P_GAIN).contains(&p) {
+                    return Err(DriverError::new(
+                        &worker.name,
+                        Some(s.id),
+                        DriverCause::InvalidGain {
+                            joint: s.joint,
+                            p_gain: p,
+                        },
+                    ));
+                }
+            }
+        }
+        round(&self.workers, &mut self.call_errors, Op::Gains, |w, slot| {
+            for (k, s) in self.workers[w].servos.iter().enumerate() {
+                slot.p_gains[k] = p_gain[s.joint];
+            }
+        })
+    }
+
     /// Every servo is tried; failures are printed per servo. Returns the first failure
     /// (all of them: [`DynamixelRobot::enable_all`]).
     fn enable(&mut self, on: bool) -> Result<(), DriverError> {
@@ -563,6 +602,9 @@ struct WorkerState<P> {
     map: [usize; JOINT_COUNT],
     data: [u8; P2_STATE.1 * JOINT_COUNT],
     goals: [(u8, i32); JOINT_COUNT],
+    /// `(id, P)` of the MX-64s, the first `n_p_gains`, for [`Op::Gains`].
+    p_gains: [(u8, u8); JOINT_COUNT],
+    n_p_gains: usize,
     scratch: [u8; 5 * JOINT_COUNT],
 }
 
@@ -594,6 +636,8 @@ impl<P: io::Read + io::Write> WorkerState<P> {
             map: [0; JOINT_COUNT],
             data: [0; P2_STATE.1 * JOINT_COUNT],
             goals: [(0, 0); JOINT_COUNT],
+            p_gains: [(0, 0); JOINT_COUNT],
+            n_p_gains: 0,
             scratch: [0; 5 * JOINT_COUNT],
         }
     }
@@ -612,11 +656,19 @@ impl<P: io::Read + io::Write> WorkerState<P> {
                         self.goals[k] = (s.id, slot.goals[k]);
                     }
                 }
+                if slot.op == Op::Gains {
+                    self.n_p_gains = 0;
+                    for (k, s) in self.servos.iter().enumerate().filter(|(_, s)| s.has_p_gain()) {
+                        self.p_gains[self.n_p_gains] = (s.id, slot.p_gains[k]);
+                        self.n_p_gains += 1;
+                    }
+                }
                 slot.op
             };
             match op {
                 Op::Read => self.read_cycle(),
                 Op::Write => self.write_cycle(),
+                Op::Gains => self.write_gains(),
                 Op::Enable(on) => self.enable(on),
                 Op::Quit => {}
             }
@@ -640,6 +692,16 @@ impl<P: io::Read + io::Write> WorkerState<P> {
             return;
         }
         if let Err(e) = self.bus.write_goals(&self.goals[..n], &mut self.scratch) {
+            self.bus_error = Some(e.on(&self.name));
+        }
+    }
+
+    fn write_gains(&mut self) {
+        let n = self.n_p_gains;
+        if n == 0 {
+            return;
+        }
+        if let Err(e) = self.bus.write_p_gains(&self.p_gains[..n], &mut self.scratch) {
             self.bus_error = Some(e.on(&self.name));
         }
     }

@@ -10,7 +10,8 @@
 //!  | worker    |  | worker    |  | worker     |     per cycle
 //!  +-----------+  +-----------+  +------------+
 //!   v1::Bus / v2_bus::Bus over the bus's port (sync write of goals; bulk/sync read of
-//!   position, speed, load; AX-12 read one by one)
+//!   position, speed, load; AX-12 read one by one; sync write of the MX-64s' P gains
+//!   when the loop's gain schedule changes)
 //!
 //!  Um7 reader thread, FootBoard reader threads: parse the broadcast stream, keep the
 //!  latest sample; `read` copies it and marks it stale when it is too old.
@@ -82,6 +83,14 @@ pub enum DriverCause {
         joint: usize,
         /// The value.
         value: f32,
+    },
+    /// A P gain the driver refuses to send (outside 1..=254 on an MX-series servo).
+    #[error("joint {joint} P gain {p_gain} is outside 1..={max}", max = crate::gains::MAX_P_GAIN)]
+    InvalidGain {
+        /// Joint index.
+        joint: usize,
+        /// The value.
+        p_gain: u8,
     },
     /// A register does not hold what the configuration says.
     #[error("{register} is {actual}, expected {expected}")]
@@ -211,9 +220,10 @@ impl RobotError for DriverError {
             },
             DriverCause::HardwareAlarm { .. } => FaultKind::DeviceFault,
             DriverCause::Open(_) | DriverCause::WorkerGone => FaultKind::Io,
-            DriverCause::InvalidTarget { .. } | DriverCause::Mismatch { .. } | DriverCause::WrongModel { .. } => {
-                FaultKind::Config
-            }
+            DriverCause::InvalidTarget { .. }
+            | DriverCause::InvalidGain { .. }
+            | DriverCause::Mismatch { .. }
+            | DriverCause::WrongModel { .. } => FaultKind::Config,
             DriverCause::Device(_) => FaultKind::DeviceFault,
         }
     }

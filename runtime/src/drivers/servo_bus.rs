@@ -1,7 +1,8 @@
 //! One servo bus of either protocol, as the drivers and the provisioning tools see it:
 //! identify, scan, and read/write control-table registers by [`Register`] (address, size
-//! and sign from [`crate::dynamixel::table`]), plus the two transactions of a control
-//! cycle ([`ServoBus::write_goals`], and the reads in [`super::dynamixel_robot`]).
+//! and sign from [`crate::dynamixel::table`]), plus the transactions of a control
+//! cycle ([`ServoBus::write_goals`], [`ServoBus::write_p_gains`] when the gain schedule
+//! changes, and the reads in [`super::dynamixel_robot`]).
 //!
 //! | protocol | identify            | scan                               | register address |
 //! |----------|---------------------|------------------------------------|------------------|
@@ -279,7 +280,47 @@ impl<P: io::Read + io::Write> ServoBus<P> {
         }
         Ok(())
     }
+
+    /// SYNC_WRITE the position P gains `(id, P)` of MX-64 servos, P in the units of
+    /// [`crate::gains`] (the 1.0 P gain register). 1.0: [`P_GAIN_V1`], 1 byte at 28;
+    /// 2.0: [`POSITION_P_GAIN_V2`] = 16 x P, 2 bytes at 84 (KPP = P2 / 128 = P / 8, the
+    /// same stiffness). Only MX-64s: an AX-12's address 28 is its CW Compliance Slope.
+    /// `scratch` holds the encoded entries (2 bytes per servo). One broadcast packet,
+    /// nothing answers; no allocation.
+    pub fn write_p_gains(&mut self, gains: &[(u8, u8)], scratch: &mut [u8]) -> Result<(), LinkError> {
+        match self {
+            ServoBus::V1(b) => {
+                for (k, &(_, p)) in gains.iter().enumerate() {
+                    scratch[k] = p;
+                }
+                let entries = gains.iter().enumerate().map(|(k, &(id, _))| (id, &scratch[k..k + 1]));
+                b.sync_write(P_GAIN_V1.address as u8, P_GAIN_V1.size, entries)?;
+            }
+            ServoBus::V2(b) => {
+                for (k, &(_, p)) in gains.iter().enumerate() {
+                    scratch[2 * k..2 * k + 2].copy_from_slice(&p2_position_p_gain(p).to_le_bytes());
+                }
+                let entries = gains
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &(id, _))| (id, &scratch[2 * k..2 * k + 2]));
+                b.sync_write(POSITION_P_GAIN_V2.address, u16::from(POSITION_P_GAIN_V2.size), entries)?;
+            }
+        }
+        Ok(())
+    }
 }
+
+/// The Protocol 2.0 Position P Gain of a 1.0 P gain: 16 x P (2.0 KPP = P2 / 128, 1.0
+/// Kp = P / 8). At most 16 x 254 = 4064, inside the register's 0..=16383.
+pub const fn p2_position_p_gain(p: u8) -> u16 {
+    16 * p as u16
+}
+
+/// P Gain of the MX-64 on 1.0 (address 28, 1 byte).
+pub const P_GAIN_V1: Register = crate::dynamixel::table::mx64_v1::P_GAIN;
+/// Position P Gain of the MX-64 on 2.0 (address 84, 2 bytes).
+pub const POSITION_P_GAIN_V2: Register = crate::dynamixel::table::mx64_v2::POSITION_P_GAIN;
 
 /// Goal Position on 1.0 (MX-64 and AX-12 alike: address 30, 2 bytes).
 pub const GOAL_POSITION_V1: Register = crate::dynamixel::table::mx64_v1::GOAL_POSITION;
@@ -292,4 +333,67 @@ fn address_u8(id: u8, reg: &Register) -> Result<u8, LinkError> {
         register: reg.name,
         value: 0,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    /// A port that keeps what was written; nothing ever answers.
+    #[derive(Default)]
+    struct Capture(Vec<u8>);
+
+    impl io::Write for Capture {
+        fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+            self.0.extend_from_slice(buf);
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl io::Read for Capture {
+        fn read(&mut self, _: &mut [u8]) -> io::Result<usize> {
+            Err(io::ErrorKind::TimedOut.into())
+        }
+    }
+
+    fn bus(protocol: Protocol) -> ServoBus<Capture> {
+        let config = BusConfig {
+            margin: Duration::from_millis(1),
+            ..BusConfig::default()
+        };
+        ServoBus::new(Capture::default(), protocol, 1_000_000, config)
+    }
+
+    #[test]
+    fn p1_p_gain_sync_write_bytes() {
+        let mut b = bus(Protocol::V1);
+        let mut scratch = [0u8; 8];
+        b.write_p_gains(&[(13, 200)], &mut scratch).unwrap();
+        // FF FF | ID FE (broadcast) | LEN = 2 + 2 + 1 * (1 + 1) = 6 | SYNC_WRITE 0x83 |
+        // address 28 (0x1C), data length 1 | servo 13 (0x0D): P 200 (0xC8) | checksum
+        // !(FE + 06 + 83 + 1C + 01 + 0D + C8) = !0x279 -> !0x79 = 0x86.
+        let want = [0xFF, 0xFF, 0xFE, 0x06, 0x83, 0x1C, 0x01, 0x0D, 0xC8, 0x86];
+        assert_eq!(b.into_inner().0, want);
+    }
+
+    #[test]
+    fn p2_position_p_gain_sync_write_bytes() {
+        let mut b = bus(Protocol::V2);
+        let mut scratch = [0u8; 8];
+        b.write_p_gains(&[(13, 200)], &mut scratch).unwrap();
+        // 16 x 200 = 3200 = 0x0C80. FF FF FD 00 | ID FE | LEN 0x000A (instruction + 4 +
+        // 1 + 2 + CRC 2 = 10) | SYNC_WRITE 0x83 | address 84 = 54 00 | data length 02 00 |
+        // servo 13 (0x0D): 80 0C | CRC-16 (poly 0x8005, init 0, no reflection) of the 15
+        // bytes before it = 0x2CE7, low byte first (worked bit by bit; the same routine
+        // gives the e-manual's PING example, FF FF FD 00 01 03 00 01 -> 19 4E).
+        let want = [
+            0xFF, 0xFF, 0xFD, 0x00, 0xFE, 0x0A, 0x00, 0x83, 0x54, 0x00, 0x02, 0x00, 0x0D, 0x80, 0x0C, 0xE7, 0x2C,
+        ];
+        assert_eq!(b.into_inner().0, want);
+        assert_eq!(p2_position_p_gain(254), 4064);
+    }
 }

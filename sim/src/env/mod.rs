@@ -17,6 +17,10 @@
 //!   safety guard would fault (IMU tilt past 50 deg: the deployed loop stops there); timeout
 //!   [`EnvConfig::timeout_s`]; the clip loops over the episode (thesis 4.6.1). Seeded:
 //!   the same seed gives the same episode bit for bit.
+//! * **Servo gains**: the reference's gain schedule ([`ReferenceMotion::gain_profile`]),
+//!   written each step at the clip time of the step's observation (the phase input's
+//!   time, wrapping with the clip), through the runtime's [`GainWriter`] as the deployed
+//!   loop does, so a policy trains with the stiffness it will run with.
 
 pub mod reward;
 mod vec;
@@ -27,6 +31,7 @@ use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
 use marta_runtime::boundary::{JointTargets, Robot, SensorFrame};
 use marta_runtime::contract::{ActionMap, ObservationBuilder, ACTION_SIZE, OBS_SIZE, TASK_BALL_OFFSET_M};
+use marta_runtime::gains::GainWriter;
 use marta_runtime::safety::{tilt_rad, Guard, SafetyConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, RngCore, SeedableRng};
@@ -166,6 +171,7 @@ pub struct KickEnv {
     map: ActionMap,
     safety: SafetyConfig,
     guard: Guard,
+    gains: GainWriter,
     points: MartaPoints,
     torso: usize,
     right_foot: [usize; 2],
@@ -274,6 +280,7 @@ impl KickEnv {
             builder: ObservationBuilder::new(&cfg, TASK_BALL_OFFSET_M),
             map: ActionMap::new(&cfg),
             guard: Guard::new(&cfg, safety.clone(), &start),
+            gains: GainWriter::new(reference.gain_profile(&cfg), &cfg),
             safety,
             spec,
             period_ns: (period_s * 1e9).round() as u64,
@@ -383,6 +390,9 @@ impl KickEnv {
             q
         };
         self.robot.enable(true).expect("the simulator's enable cannot fail");
+        // reset_to rebuilt the servos at the configured gains.
+        self.gains.forget();
+        self.apply_gains(self.t0);
         let qf = q.map(|v| v as f32);
         self.guard = Guard::new(&self.cfg, self.safety.clone(), &qf);
         self.map.to_action(&qf, &mut self.prev_action);
@@ -456,6 +466,7 @@ impl KickEnv {
             self.observe_now(actor, critic);
             return self.info;
         }
+        self.apply_gains(self.t0 + self.k as f64 * self.period_s);
         let mut proposed = [0.0f32; JOINT_COUNT];
         self.map.to_targets(a, &mut proposed);
         let out = self.guard.guard(&proposed, &self.frame);
@@ -552,6 +563,20 @@ impl KickEnv {
             com_vel: (com - self.prev_com) * inv,
         };
         (state, com)
+    }
+
+    /// Write the gain schedule's phase at reference time `t_ref` (its clip time, as the
+    /// phase input takes it), if it changed.
+    fn apply_gains(&mut self, t_ref: f64) {
+        let clip_t = self.reference.phase(t_ref) * self.reference.duration_s();
+        self.gains
+            .apply(&mut self.robot, Some(clip_t))
+            .expect("the gain profile was checked against the robot (check_robot)");
+    }
+
+    /// The gain schedule's writes so far (one per reset, one per change of phase).
+    pub fn gain_writes(&self) -> u64 {
+        self.gains.writes()
     }
 
     /// The reference's state at reference time `t`.

@@ -25,7 +25,10 @@
 //! Side effects of registers: Torque Enable switches the simulated servo; Goal Position
 //! (checked against the CW/CCW Angle Limits on 1.0: clamped, angle-limit bit; against the
 //! Min/Max Position Limit on 2.0: refused, data-limit error) becomes its goal; Torque
-//! Limit (1.0) and PWM Limit (2.0) scale its torque; Lock (1.0) and torque on (2.0) lock
+//! Limit (1.0) and PWM Limit (2.0) scale its torque; P Gain (1.0, MX-64) and Position P
+//! Gain (2.0, as P2 / 16) set its stiffness, and read back as written (until a host
+//! writes one, the simulated servo runs `marta.toml`'s gains, as a real one does once the
+//! driver's torque-on has written them); Lock (1.0) and torque on (2.0) lock
 //! the EEPROM; ID renames the servo. Present Position/Speed/Load (1.0) and Present
 //! Position/Velocity/Current (2.0) come from the joint's true state through the same
 //! conversions the host driver inverts ([`marta_runtime::drivers::JointCodec`]).
@@ -323,6 +326,14 @@ impl VirtualServo {
                 "Goal Position" => {
                     let rad = self.codec.position_rad(v as i32);
                     world.command(|c| c.goal_rad[self.joint] = Some(rad));
+                }
+                // The position P gain: the simulated servo's stiffness (its model is in
+                // 1.0 units; 2.0's KPP = P2 / 128 is 1.0's P / 8 at P = P2 / 16, rounded,
+                // saturating at 255).
+                "P Gain" => world.command(|c| c.p_gain[self.joint] = Some(v.clamp(0, 255) as u8)),
+                "Position P Gain" => {
+                    let p = ((v as f64) / 16.0).round().clamp(0.0, 255.0) as u8;
+                    world.command(|c| c.p_gain[self.joint] = Some(p))
                 }
                 "Torque Limit" => world.command(|c| c.torque_limit[self.joint] = v as f64 / 1023.0),
                 "PWM Limit" => world.command(|c| c.torque_limit[self.joint] = v as f64 / 885.0),

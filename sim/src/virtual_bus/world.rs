@@ -2,7 +2,7 @@
 //! its own thread.
 //!
 //! ```text
-//!   virtual servos/IMU/feet ---- Commands (goals, torque on, torque limit) ----> physics
+//!   virtual servos/IMU/feet -- Commands (goals, torque on/limit, P gain) ---> physics
 //!   (their own threads)     <--- Snapshot (joint states, IMU, pads, posture) ---- thread
 //! ```
 //!
@@ -60,6 +60,8 @@ pub struct Snapshot {
     pub steps: u64,
     /// The simulation failed (diverged); time has stopped.
     pub failed: bool,
+    /// The P gain each simulated servo runs with (1.0 register units; 0: none, AX-12).
+    pub p_gain: [u8; JOINT_COUNT],
 }
 
 impl Snapshot {
@@ -80,6 +82,8 @@ pub struct Commands {
     pub torque_on: [bool; JOINT_COUNT],
     /// Torque limit, fraction of stall torque.
     pub torque_limit: [f64; JOINT_COUNT],
+    /// P gain per joint (1.0 register units), when one was written since the last step.
+    pub p_gain: [Option<u8>; JOINT_COUNT],
 }
 
 /// The state shared between the physics thread and the devices.
@@ -119,6 +123,10 @@ pub struct World {
     thread: Option<JoinHandle<()>>,
 }
 
+fn p_gains(robot: &SimRobot) -> [u8; JOINT_COUNT] {
+    std::array::from_fn(|j| robot.servo(j).p_gain().unwrap_or(0))
+}
+
 fn chest_height(robot: &SimRobot) -> f64 {
     let (link, mount) = robot.model().imu;
     (robot.link_pose(link) * Point3::from(mount.translation.vector)).z
@@ -148,11 +156,13 @@ impl World {
             lag_skips: 0,
             steps: 0,
             failed: false,
+            p_gain: p_gains(&robot),
         };
         let commands = Commands {
             goal_rad: [None; JOINT_COUNT],
             torque_on: [false; JOINT_COUNT],
             torque_limit: [1.0; JOINT_COUNT],
+            p_gain: [None; JOINT_COUNT],
         };
         let shared = Arc::new(Shared {
             snapshot: Mutex::new(snapshot),
@@ -210,12 +220,17 @@ fn run(mut robot: SimRobot, shared: &Shared) {
             let mut c = lock(&shared.commands);
             let copy = *c;
             c.goal_rad = [None; JOINT_COUNT];
+            c.p_gain = [None; JOINT_COUNT];
             copy
         };
         for (j, seen) in ever_on.iter_mut().enumerate() {
             let s = robot.servo_mut(j);
             if let Some(g) = c.goal_rad[j] {
                 s.set_goal_rad(g);
+            }
+            if let Some(p) = c.p_gain[j] {
+                // false on an AX-12 (no P gain): its devices never send one.
+                s.set_p_gain(p);
             }
             s.torque_on = c.torque_on[j];
             s.torque_limit = c.torque_limit[j].clamp(0.0, 1.0);
@@ -263,6 +278,7 @@ fn run(mut robot: SimRobot, shared: &Shared) {
             s.lag_skips = lag_skips;
             s.steps = robot.physics_steps();
             s.failed = failed;
+            s.p_gain = p_gains(&robot);
         }
         // To the next step (or a short nap while held).
         match origin {
