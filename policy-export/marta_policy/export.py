@@ -17,6 +17,13 @@ observations (rollouts of the simulator plus random ones); the maximum absolute
 difference must be <= ``--tol`` (1e-5). ``--check FILE`` re-checks an exported file
 without its torch model (onnxruntime vs the Rust runtime, and the runtime's contract
 check), e.g. after a change of the runtime's evaluator or for a file from another exporter.
+
+Servo gains: the file carries the gain schedule the policy trained with
+(``marta.gain_profile``, from ``marta policy contract --reference``; the runtime writes it
+to the servos). The reference is the training's (``train.json``'s ``reference``) unless
+``--reference`` names one; a schedule that differs from the one in ``train.json``'s
+contract is refused, and a policy trained before schedules existed gets none (the
+configured gains, as it trained).
 """
 
 from __future__ import annotations
@@ -132,6 +139,27 @@ class _PlainModule(nn.Module):
         return th.atanh(th.clamp(self.m(obs), -1 + 1e-7, 1 - 1e-7))
 
 
+GAIN_PROFILE = "marta.gain_profile"
+
+
+def trained_gains(contract: Contract, train: dict) -> None:
+    """Make ``contract`` carry the gain schedule the policy trained with, as ``train.json``'s
+    contract recorded it (without one, e.g. a bare torch actor: the reference's). Raises
+    ``ValueError`` when the reference's schedule is not the one trained with."""
+    trained = train.get("contract")
+    if trained is None:
+        return
+    if GAIN_PROFILE not in trained:
+        # Trained before gain schedules: the configured gains, which is what no key means.
+        contract.metadata.pop(GAIN_PROFILE, None)
+    elif trained[GAIN_PROFILE] != contract.metadata.get(GAIN_PROFILE):
+        raise ValueError(
+            f"the reference's gain profile is not the one the policy trained with (train.json: "
+            f"{trained[GAIN_PROFILE]}; reference: {contract.metadata.get(GAIN_PROFILE)}); "
+            f"export with the training's --reference {train.get('reference', '')}".rstrip()
+        )
+
+
 def export_onnx(actor: DeterministicActor, contract: Contract, out: Path, extra: dict[str, str]) -> None:
     """Write ``out`` with the contract metadata."""
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -216,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="the .onnx file to write (not with --check)")
     p.add_argument("--rate", type=float, help="control rate, Hz (default: the training's)")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    p.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
+    p.add_argument("--reference", type=Path, help="reference motion (default: the training's, else the shipped kick)")
     p.add_argument("--tol", type=float, default=1e-5, help="parity tolerance (max abs difference)")
     p.add_argument("--parity-rollout", type=int, default=200)
     p.add_argument("--parity-random", type=int, default=56)
@@ -234,7 +262,13 @@ def main(argv: list[str] | None = None) -> int:
     rate = args.rate or train.get("rate_hz")
     if not rate:
         p.error("--rate is needed when the training's rate is not known")
-    contract = Contract.query(rate, args.reference, args.config, train.get("start_pose", "clip"))
+    reference = args.reference or Path(train.get("reference") or DEFAULT_REFERENCE)
+    contract = Contract.query(rate, reference, args.config, train.get("start_pose", "clip"))
+    try:
+        trained_gains(contract, train)
+    except ValueError as e:
+        print(f"marta-export: {e}", file=sys.stderr)
+        return 2
     extra = {
         "marta.export.source": str(args.model or args.torch_actor),
         "marta.export.trainer": train.get("trainer", train.get("source", "unknown")),
@@ -265,7 +299,7 @@ def check_file(args: argparse.Namespace) -> int:
     except Exception as e:  # onnx's DecodeError for a file that is not ONNX, or no contract
         print(f"marta-export: {args.check}: {e}", file=sys.stderr)
         return 2
-    contract = Contract.query(rate, args.reference, args.config)
+    contract = Contract.query(rate, args.reference or DEFAULT_REFERENCE, args.config)
     report = {"onnx": str(args.check), "rate_hz": rate}
     obs = parity_observations(contract, args.parity_rollout, args.parity_random, seed=1)
     report["parity"] = parity(None, args.check, obs, args.config)

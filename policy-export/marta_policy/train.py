@@ -159,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         "residual_scale": args.residual_scale,
         "neutral_start": args.neutral_start,
         "start_pose": start_pose,
+        "reference": str(args.reference),
         "prior": prior.to_dict() if prior else None,
         "hyper": {k: getattr(args, k) for k in ("lr", "gamma", "tau", "batch", "net", "buffer", "learning_starts",
                                                  "train_freq", "gradient_steps", "timeout")},
