@@ -860,6 +860,11 @@ mod tests {
         r.write_gains(&p).unwrap();
         r.sleep_until_ns(2_500_000_000).unwrap();
         let stiff = sag(&r);
+        eprintln!(
+            "left shoulder held at 80 deg: sags {:.3} deg at P = 32, {:.3} deg at P = 254",
+            soft.to_degrees(),
+            stiff.to_degrees()
+        );
         assert!(
             stiff < 0.3 * soft,
             "the shoulder sags {:.3} deg at P = 254, {:.3} deg at P = 32",
