@@ -544,8 +544,9 @@ impl Contract {
             start_pose_rad,
             gain_profile: match get(keys::GAIN_PROFILE) {
                 None => None,
-                Some(v) => Some(serde_json::from_str(&v).map_err(|e| ContractError::Malformed {
-                    key: format!("{} ({e})", keys::GAIN_PROFILE),
+                Some(v) => Some(serde_json::from_str(&v).map_err(|e| ContractError::Invalid {
+                    key: keys::GAIN_PROFILE.to_string(),
+                    why: e.to_string(),
                     value: v,
                 })?),
             },
