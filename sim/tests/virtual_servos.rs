@@ -168,7 +168,7 @@ fn a_truncated_packet_does_not_deafen_the_bus() {
     // A packet to servo 11 cut after its ID: the next byte would be read as its length.
     p.write_all(&[0xFF, 0xFF, 0x0B]).unwrap();
     p.flush().unwrap();
-    // Far longer than the servo's idle timeout (1 ms at 1 Mbps): the gap is seen by the
+    // Far longer than the servo's idle timeout (10 ms at 1 Mbps): the gap is seen by the
     // bus thread's reads, which a loaded test machine can delay by tens of ms.
     std::thread::sleep(Duration::from_millis(300));
     let mut bus = v1::Bus::with_config(p, 1_000_000, fast());

@@ -391,11 +391,14 @@ impl std::fmt::Debug for VirtualBus {
 }
 
 /// How long the line may be idle inside a packet before the partial packet is dropped:
-/// 50 byte times at the bus's baud (a host writes a packet in one go: its bytes follow
-/// each other with no gap), and at least 1 ms (the OS's scheduling of the pty reads).
+/// 50 byte times at the bus's baud, and at least 10 ms. A host writes a packet in one go,
+/// but its bytes can still come in pieces: a USB-serial adapter sends a long packet in
+/// 1 ms USB frames, and a pty hands a write to its reader through a kernel work queue
+/// that a loaded machine delays by milliseconds. A host retries a lost answer after its
+/// deadline (the wire time plus a margin, 20 ms by default), after this timeout.
 pub fn packet_idle_timeout(baud: u32) -> Duration {
     let byte = Duration::from_secs_f64(10.0 / f64::from(baud.max(1)));
-    (byte * 50).max(Duration::from_millis(1))
+    (byte * 50).max(Duration::from_millis(10))
 }
 
 /// Sleep until `t`: the OS sleep to within 300 us, then yield until it is reached (the
@@ -839,10 +842,11 @@ mod idle_tests {
     use std::time::Duration;
 
     #[test]
-    fn the_idle_timeout_is_50_byte_times_and_at_least_1_ms() {
-        assert_eq!(packet_idle_timeout(1_000_000), Duration::from_millis(1));
-        // 50 bytes of 10 bits: 8.68 ms at 57 600 bit/s, 52.1 ms at 9600 (to the ns).
-        for (baud, ns) in [(57_600u32, 8_680_555u128), (9_600, 52_083_333)] {
+    fn the_idle_timeout_is_50_byte_times_and_at_least_10_ms() {
+        assert_eq!(packet_idle_timeout(1_000_000), Duration::from_millis(10));
+        assert_eq!(packet_idle_timeout(57_600), Duration::from_millis(10));
+        // 50 bytes of 10 bits: 52.1 ms at 9600 bit/s, 26.0 ms at 19 200 (to 50 ns).
+        for (baud, ns) in [(9_600u32, 52_083_333u128), (19_200, 26_041_666)] {
             let got = packet_idle_timeout(baud).as_nanos();
             assert!(got.abs_diff(ns) <= 50, "{baud}: {got} ns");
         }
