@@ -65,8 +65,8 @@ pub struct FromVideoArgs {
     /// skeleton, Marta's retargeted pose) into this folder.
     #[arg(long)]
     plots: Option<PathBuf>,
-    /// What the policy imitates: 1 = joint angles (IK), 2 = rescaled positions.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    /// What the policy imitates, in [1, 2]: 1 = joint angles (IK), 2 = rescaled positions.
+    #[arg(long, default_value_t = 1, allow_hyphen_values = true, value_parser = crate::args::int_in(1u8, 2))]
     procedure: u8,
     /// The robot configuration.
     #[arg(long, default_value_os_t = marta_config::default_config_path())]
