@@ -33,15 +33,31 @@ use crate::boundary::{JointTargets, Robot, SensorFrame};
 use crate::contract::{ActionMap, ObservationBuilder, ACTION_SIZE, OBS_SIZE};
 use crate::policy::{Policy, PolicyError};
 use crate::recorder::{Record, Recorder};
-use crate::safety::{flags, min_jerk, Guard};
+use crate::safety::{flags, min_jerk, Fault, Guard};
 
 /// Settings of one run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoopConfig {
     /// Control period, ns.
     pub period_ns: u64,
-    /// Length of the policy phase (after the ramp), ns; 0 runs until stopped.
+    /// Length of the whole run from its first cycle (ramp, kicks, recoveries, stands), ns;
+    /// 0 runs until stopped (or, with `stand_after` false, until the last kick ends). The
+    /// hold after it is not counted.
     pub duration_ns: u64,
+    /// Kicks (each: ramp to the start pose, one pass over the clip; between two, a
+    /// recovery to the neutral stance and a stand of `stand_s`). 0 counts as 1.
+    pub kicks: u32,
+    /// Caps one kick's policy phase, ns; 0: one pass over the clip (a policy without a
+    /// clip then runs until the run ends).
+    pub kick_ns: u64,
+    /// Min-jerk return to the neutral stance after a kick, s; stretched when the guard's
+    /// rate limit needs longer.
+    pub recover_s: f64,
+    /// Stand between two kicks, s.
+    pub stand_s: f64,
+    /// After the last kick: recover and stand until the run ends (the deployed kick).
+    /// `false`: stop right after it (an evaluation episode: ramp, one kick, hold).
+    pub stand_after: bool,
     /// Min-jerk ramp from the present pose to the start pose, s; stretched when the guard's
     /// rate limit needs longer (see [`ramp_cycles`]).
     pub ramp_s: f64,
@@ -49,11 +65,125 @@ pub struct LoopConfig {
     pub hold_s: f64,
     /// Never enable torque, never write targets.
     pub dry_run: bool,
-    /// The reference clip's duration, s (the phase input wraps over it); 0: phase 0.
+    /// The reference clip's duration, s: a kick is one pass over it, the phase input going
+    /// from 0 up to (never reaching) 1; 0: phase 0.
     pub clip_duration_s: f64,
     /// The robot's clock is the wall clock (hardware, real-time simulation): period
     /// jitter is measured. In fast simulation it is not meaningful and not reported.
     pub wall_clock: bool,
+}
+
+/// The named phases of a run, in order (the flight log flags each cycle with its phase's
+/// flag, see [`Lifecycle::flag`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Lifecycle {
+    /// Read the present pose (every joint valid, else no torque), torque on.
+    Start,
+    /// Min-jerk to the policy's start pose, through the guard.
+    Ramp,
+    /// The policy, one pass over the clip.
+    Kick,
+    /// Min-jerk back to the neutral stance, through the guard.
+    Recover,
+    /// The neutral stance held, through the guard (faults still checked).
+    Stand,
+    /// The safe stop's hold of the last safe targets.
+    Hold,
+    /// Torque off.
+    Stop,
+}
+
+impl Lifecycle {
+    /// The flight-log flag of the phase's cycles (0 for the phases without cycles).
+    pub fn flag(self) -> u32 {
+        match self {
+            Lifecycle::Ramp => flags::RAMP,
+            Lifecycle::Kick => flags::KICK,
+            Lifecycle::Recover => flags::RECOVER,
+            Lifecycle::Stand => flags::STAND,
+            Lifecycle::Hold => flags::HOLD,
+            Lifecycle::Start | Lifecycle::Stop => 0,
+        }
+    }
+}
+
+/// Why a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndedBy {
+    /// It ran its course: the duration, or the last kick of an episode.
+    Completed,
+    /// A stop request (SIGINT/SIGTERM).
+    Signal,
+    /// The guard raised a fault.
+    Fault,
+    /// The robot or the policy failed, or torque could not be turned off.
+    Error,
+}
+
+impl EndedBy {
+    /// The run failed: the process exit status is non-zero exactly then.
+    pub fn failed(self) -> bool {
+        matches!(self, EndedBy::Fault | EndedBy::Error)
+    }
+
+    /// The value in a report.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EndedBy::Completed => "completed",
+            EndedBy::Signal => "signal",
+            EndedBy::Fault => "fault",
+            EndedBy::Error => "error",
+        }
+    }
+}
+
+impl std::fmt::Display for EndedBy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The fault that ended a run, structured: the device where it has one.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FaultDetail {
+    /// `fall`, `comm`, `hardware`, `imu`, `foot`, `nonfinite` or `no_pose`.
+    pub kind: &'static str,
+    /// The lifecycle phase it was raised in.
+    pub phase: Lifecycle,
+    /// The joint, where the fault is a servo's.
+    pub joint: Option<String>,
+    /// The joint's bus.
+    pub bus: Option<String>,
+    /// The joint's servo ID on that bus.
+    pub servo_id: Option<u8>,
+    /// The report's line for it.
+    pub text: String,
+}
+
+impl FaultDetail {
+    /// From a guard fault.
+    pub fn new(fault: &Fault, cfg: &RobotConfig, phase: Lifecycle) -> Self {
+        let (kind, joint) = match *fault {
+            Fault::Fall { .. } => ("fall", None),
+            Fault::Comm { joint, .. } => ("comm", Some(joint)),
+            Fault::Hardware { joint, .. } => ("hardware", Some(joint)),
+            Fault::Imu { .. } => ("imu", None),
+            Fault::Foot { .. } => ("foot", None),
+            Fault::NonFinite { .. } => ("nonfinite", None),
+            Fault::NoPose { joint } => ("no_pose", Some(joint)),
+        };
+        let j = joint.and_then(|j| cfg.joints.get(j));
+        FaultDetail {
+            kind,
+            phase,
+            joint: j.map(|j| j.name.clone()),
+            bus: j.and_then(|j| cfg.buses.get(j.bus)).map(|b| b.name.clone()),
+            servo_id: j.map(|j| j.id),
+            text: fault.describe(cfg),
+        }
+    }
 }
 
 /// Percentiles of a timing, us.
@@ -159,12 +289,18 @@ pub struct PhaseTimings {
 /// What happened in a run.
 #[derive(Debug, Clone, Serialize)]
 pub struct LoopReport {
-    /// Policy cycles.
+    /// Policy cycles ([`Lifecycle::Kick`], all kicks).
     pub cycles: u64,
-    /// Ramp cycles before the policy.
+    /// [`Lifecycle::Ramp`] cycles (to the start pose, before each kick).
     pub ramp_cycles: u64,
-    /// Hold cycles after it.
+    /// [`Lifecycle::Recover`] cycles (back to the neutral stance after a kick).
+    pub recover_cycles: u64,
+    /// [`Lifecycle::Stand`] cycles (the neutral stance, guarded).
+    pub stand_cycles: u64,
+    /// [`Lifecycle::Hold`] cycles (the safe stop's hold of the last safe targets).
     pub hold_cycles: u64,
+    /// Kicks completed (their pass over the clip ended).
+    pub kicks: u32,
     /// Cycles that ended after the next deadline.
     pub overruns: u64,
     /// Deadlines skipped because a cycle ran past them.
@@ -192,8 +328,10 @@ pub struct LoopReport {
     pub imu_stale_cycles: u64,
     /// Cycles with a foot board stale or not finite.
     pub foot_stale_cycles: u64,
-    /// `"duration"`, `"signal"`, `"fault"` or `"error"`.
-    pub ended_by: &'static str,
+    /// Why the run ended.
+    pub ended_by: EndedBy,
+    /// The fault that ended it (the first one), with its device where it has one.
+    pub fault: Option<FaultDetail>,
     /// Torque was enabled at some point.
     pub torque_enabled: bool,
     /// Torque was turned off at the end (always attempted, after the hold).
@@ -236,6 +374,8 @@ pub struct ControlLoop<'a> {
     prev_k: u64,
     robot_t0: u64,
     k: u64,
+    lifecycle: Lifecycle,
+    ended: Option<EndedBy>,
 }
 
 fn ns_since(t: Instant) -> u32 {
@@ -272,7 +412,10 @@ impl<'a> ControlLoop<'a> {
             report: LoopReport {
                 cycles: 0,
                 ramp_cycles: 0,
+                recover_cycles: 0,
+                stand_cycles: 0,
                 hold_cycles: 0,
+                kicks: 0,
                 overruns: 0,
                 skipped_deadlines: 0,
                 period_jitter: None,
@@ -286,7 +429,8 @@ impl<'a> ControlLoop<'a> {
                 stale_cycles: 0,
                 imu_stale_cycles: 0,
                 foot_stale_cycles: 0,
-                ended_by: "",
+                ended_by: EndedBy::Error,
+                fault: None,
                 torque_enabled: false,
                 torque_off_at_end: false,
                 log_dropped: 0,
@@ -296,19 +440,33 @@ impl<'a> ControlLoop<'a> {
             prev_k: 0,
             robot_t0: 0,
             k: 0,
+            lifecycle: Lifecycle::Start,
+            ended: None,
         }
     }
 
-    /// Run: ramp, policy until the duration, a stop request or a fault, then hold and
-    /// torque off. The safe stop is attempted even when the robot fails.
+    /// Run the lifecycle: [`Lifecycle::Start`] (torque on from a valid pose), then per kick
+    /// a [`Lifecycle::Ramp`] to the start pose, one [`Lifecycle::Kick`] (one pass over the
+    /// clip) and, unless it was the last kick of an episode that stops after it
+    /// (`stand_after` false), a [`Lifecycle::Recover`] to the neutral stance and a
+    /// [`Lifecycle::Stand`]; it ends at the duration, a stop request or a fault, then
+    /// [`Lifecycle::Hold`] and [`Lifecycle::Stop`] (torque off). The safe stop is attempted
+    /// even when the robot fails.
     pub fn run<R: Robot>(mut self, robot: &mut R, stop: &AtomicBool) -> Result<LoopReport, LoopError<R::Error>> {
         let result = self.run_inner(robot, stop);
         // Safe stop, whatever happened: hold, then torque off.
         let hold = self.hold(robot);
+        self.lifecycle = Lifecycle::Stop;
         if !self.lc.dry_run {
             match robot.enable(false) {
                 Ok(()) => self.report.torque_off_at_end = true,
-                Err(e) => self.report.faults.push(format!("torque off failed: {e}")),
+                Err(e) => {
+                    self.report.faults.push(format!("torque off failed: {e}"));
+                    // A run whose torque could not be turned off did not end well.
+                    if matches!(self.ended, Some(EndedBy::Completed | EndedBy::Signal)) {
+                        self.ended = Some(EndedBy::Error);
+                    }
+                }
             }
         }
         self.finish_report();
@@ -316,41 +474,126 @@ impl<'a> ControlLoop<'a> {
     }
 
     fn run_inner<R: Robot>(&mut self, robot: &mut R, stop: &AtomicBool) -> Result<(), LoopError<R::Error>> {
-        let period = self.lc.period_ns;
+        self.lifecycle = Lifecycle::Start;
         robot.read(&mut self.frame).map_err(LoopError::Robot)?;
         self.robot_t0 = robot.now_ns();
         self.wall_t0 = Instant::now();
         // Nothing to ramp from without a valid pose: torque stays off.
         if let Some(fault) = self.guard.check_start(&self.frame) {
-            self.report.faults.push(fault.describe(self.cfg));
-            self.report.ended_by = "fault";
+            self.fault(fault);
             return Ok(());
         }
         if !self.lc.dry_run {
             robot.enable(true).map_err(LoopError::Robot)?;
             self.report.torque_enabled = true;
         }
-
-        if !self.ramp(robot, stop)? {
-            return Ok(());
-        }
-        let start = &self.policy.contract().start_pose_rad;
-        let q1 = self
-            .guard
-            .clamp_to_limits(&std::array::from_fn(|j| start.get(j).copied().unwrap_or(0.0) as f32));
-        self.map.to_action(&q1, &mut self.prev_action);
-
-        // The policy.
-        let cycles = if self.lc.duration_ns == 0 {
-            u64::MAX
-        } else {
-            self.lc.duration_ns.div_ceil(period)
-        };
-        let t_policy0 = self.k;
-        while self.report.cycles < cycles {
-            if stop.load(Ordering::Relaxed) {
-                self.report.ended_by = "signal";
+        // The ramp starts from the measured pose; later moves from the last safe targets.
+        self.guard.set_last_safe(&self.frame.joints.position_rad);
+        let start = self.start_pose();
+        let neutral: [f32; JOINT_COUNT] = self.guard.clamp_to_limits(&self.cfg.neutral_pose().map(|v| v as f32));
+        let kicks = self.lc.kicks.max(1);
+        for kick in 0..kicks {
+            if !self.move_to(robot, stop, &start, self.lc.ramp_s, Lifecycle::Ramp)? {
                 return Ok(());
+            }
+            if !self.kick(robot, stop)? {
+                return Ok(());
+            }
+            self.report.kicks += 1;
+            let last = kick + 1 == kicks;
+            if last && !self.lc.stand_after {
+                break;
+            }
+            if !self.move_to(robot, stop, &neutral, self.lc.recover_s, Lifecycle::Recover)? {
+                return Ok(());
+            }
+            let stand_cycles = if last {
+                u64::MAX
+            } else {
+                self.cycles_of(self.lc.stand_s)
+            };
+            if !self.stand(robot, stop, &neutral, stand_cycles)? {
+                return Ok(());
+            }
+        }
+        self.ended = Some(EndedBy::Completed);
+        Ok(())
+    }
+
+    /// The policy's start pose, clamped to the limits.
+    fn start_pose(&self) -> [f32; JOINT_COUNT] {
+        let start = &self.policy.contract().start_pose_rad;
+        self.guard
+            .clamp_to_limits(&std::array::from_fn(|j| start.get(j).copied().unwrap_or(0.0) as f32))
+    }
+
+    /// Cycles in `s` seconds (0 for NaN or negative).
+    fn cycles_of(&self, s: f64) -> u64 {
+        let n = (s * 1e9 / self.lc.period_ns as f64).round();
+        if n > 0.0 {
+            n as u64
+        } else {
+            0
+        }
+    }
+
+    /// Before a cycle: whether the run must end now (a stop request, or the run's
+    /// duration reached), with `ended` set.
+    fn must_end(&mut self, stop: &AtomicBool) -> bool {
+        if stop.load(Ordering::Relaxed) {
+            self.ended = Some(EndedBy::Signal);
+            return true;
+        }
+        let total = self.lc.duration_ns.div_ceil(self.lc.period_ns);
+        if self.lc.duration_ns > 0 && self.k >= total {
+            self.ended = Some(EndedBy::Completed);
+            return true;
+        }
+        false
+    }
+
+    fn fault(&mut self, fault: Fault) {
+        if self.report.fault.is_none() {
+            self.report.fault = Some(FaultDetail::new(&fault, self.cfg, self.lifecycle));
+        }
+        self.report.faults.push(fault.describe(self.cfg));
+        self.ended = Some(EndedBy::Fault);
+    }
+
+    /// One kick: the policy over one pass of the clip, phase `i T / clip` for policy
+    /// cycle `i = 0, 1, ...` (the first step sees phase 0, like training's standing
+    /// starts) while it is below 1: it never wraps. `kick_ns` > 0 caps its length; a
+    /// policy without a clip runs until the run ends. Returns `false` when the run must
+    /// end.
+    fn kick<R: Robot>(&mut self, robot: &mut R, stop: &AtomicBool) -> Result<bool, LoopError<R::Error>> {
+        self.lifecycle = Lifecycle::Kick;
+        let start = self.start_pose();
+        self.map.to_action(&start, &mut self.prev_action);
+        let period_s = self.lc.period_ns as f64 * 1e-9;
+        let clip_s = self.lc.clip_duration_s;
+        let cap = if self.lc.kick_ns > 0 {
+            self.lc.kick_ns.div_ceil(self.lc.period_ns)
+        } else {
+            u64::MAX
+        };
+        let mut i = 0u64;
+        loop {
+            // Time into the clip of this policy step, s.
+            let clip_t_s = i as f64 * period_s;
+            let phase = if clip_s > 0.0 {
+                let ph = clip_t_s / clip_s;
+                if !(ph < 1.0) {
+                    return Ok(true);
+                }
+                ph as f32
+            } else {
+                0.0
+            };
+            if i >= cap {
+                return Ok(true);
+            }
+            if self.must_end(stop) {
+                return Ok(false);
             }
             let lateness = self.wait_next(robot)?;
             let mut t = [0u32; 6];
@@ -362,7 +605,6 @@ impl<'a> ControlLoop<'a> {
 
             // observe
             let t1 = Instant::now();
-            let phase = self.phase(self.k - t_policy0);
             self.builder.build(&self.frame, &self.prev_action, phase, &mut self.obs);
             t[1] = ns_since(t1);
 
@@ -385,7 +627,7 @@ impl<'a> ControlLoop<'a> {
 
             // record
             let t5 = Instant::now();
-            let mut f = out.flags | self.dry_flag();
+            let mut f = out.flags | flags::KICK | self.dry_flag();
             if robot.now_ns() > self.deadline(self.k + 1) {
                 self.report.overruns += 1;
                 f |= flags::OVERRUN;
@@ -404,62 +646,99 @@ impl<'a> ControlLoop<'a> {
             self.report.cycles += 1;
             self.count(f);
             if let Some(fault) = out.fault {
-                self.report.faults.push(fault.describe(self.cfg));
-                self.report.ended_by = "fault";
-                return Ok(());
+                self.fault(fault);
+                return Ok(false);
             }
+            i += 1;
         }
-        self.report.ended_by = "duration";
-        Ok(())
     }
 
-    /// Ramp from the measured pose to the policy's start pose (clamped to the limits): a
-    /// min-jerk profile over [`ramp_cycles`] cycles, then the start pose itself until the
-    /// guard's targets are on it. Every target passes [`Guard::guard`] (clamp, rate limit,
-    /// faults). Returns `false` when the run must end (signal or fault).
+    /// A guarded move from the last safe targets to `q1` (within the limits): a min-jerk
+    /// profile over [`ramp_cycles`] cycles (`seconds`, stretched when the guard's rate
+    /// limit needs longer), then `q1` itself until the guard's targets are on it. Every
+    /// target passes [`Guard::guard`] (clamp, rate limit, faults). The ramp to the start
+    /// pose and the recovery to the neutral stance. Returns `false` when the run must end
+    /// (duration, signal or fault).
     #[allow(clippy::needless_range_loop)] // j indexes three parallel per-joint arrays
-    fn ramp<R: Robot>(&mut self, robot: &mut R, stop: &AtomicBool) -> Result<bool, LoopError<R::Error>> {
-        let start = &self.policy.contract().start_pose_rad;
-        let q1 = self
-            .guard
-            .clamp_to_limits(&std::array::from_fn(|j| start.get(j).copied().unwrap_or(0.0) as f32));
-        self.guard.set_last_safe(&self.frame.joints.position_rad);
+    fn move_to<R: Robot>(
+        &mut self,
+        robot: &mut R,
+        stop: &AtomicBool,
+        q1: &[f32; JOINT_COUNT],
+        seconds: f64,
+        phase: Lifecycle,
+    ) -> Result<bool, LoopError<R::Error>> {
+        self.lifecycle = phase;
         let q0 = *self.guard.last_safe();
         let step = self.guard.config().max_step_rad;
-        let requested = (self.lc.ramp_s * 1e9 / self.lc.period_ns as f64).round() as u64;
-        let n = ramp_cycles(&q0, &q1, &step, requested);
-        // After the profile: cycles the guard may still need to land on the start pose
+        let n = ramp_cycles(&q0, q1, &step, self.cycles_of(seconds));
+        // After the profile: cycles the guard may still need to land on the target
         // (float rounding of the profile), bounded.
-        let settle = ramp_cycles(&q0, &q1, &step, 0) + 2;
+        let settle = ramp_cycles(&q0, q1, &step, 0) + 2;
         let mut r = 0u64;
-        while !(r >= n && *self.guard.last_safe() == q1) && r < n.saturating_add(settle) {
-            if stop.load(Ordering::Relaxed) {
-                self.report.ended_by = "signal";
+        while !(r >= n && self.guard.last_safe() == q1) && r < n.saturating_add(settle) {
+            if self.must_end(stop) {
                 return Ok(false);
             }
             r += 1;
-            self.wait_next(robot)?;
-            robot.read(&mut self.frame).map_err(LoopError::Robot)?;
             if r >= n {
-                self.proposed = q1;
+                self.proposed = *q1;
             } else {
                 let s = min_jerk(r as f64 / n as f64) as f32;
                 for j in 0..JOINT_COUNT {
                     self.proposed[j] = q0[j] + (q1[j] - q0[j]) * s;
                 }
             }
-            let out = self.guard.guard(&self.proposed, &self.frame);
-            self.proposed = out.targets;
-            self.write_targets(robot)?;
-            self.report.ramp_cycles += 1;
-            let f = out.flags | flags::RAMP | self.dry_flag();
-            self.count(f);
-            self.log(f, [0; 6], 0.0, 0);
-            if let Some(fault) = out.fault {
-                self.report.faults.push(fault.describe(self.cfg));
-                self.report.ended_by = "fault";
+            if !self.guarded_cycle(robot)? {
                 return Ok(false);
             }
+        }
+        Ok(true)
+    }
+
+    /// Stand: hold `q` (the neutral stance) for `cycles` cycles, or until the run ends,
+    /// every cycle through the guard (a fall while standing is a fault).
+    fn stand<R: Robot>(
+        &mut self,
+        robot: &mut R,
+        stop: &AtomicBool,
+        q: &[f32; JOINT_COUNT],
+        cycles: u64,
+    ) -> Result<bool, LoopError<R::Error>> {
+        self.lifecycle = Lifecycle::Stand;
+        let mut r = 0u64;
+        while r < cycles {
+            if self.must_end(stop) {
+                return Ok(false);
+            }
+            r += 1;
+            self.proposed = *q;
+            if !self.guarded_cycle(robot)? {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+
+    /// One cycle of a scripted phase (ramp, recover, stand): wait, read, guard
+    /// `self.proposed`, write, record. Returns `false` on a fault.
+    fn guarded_cycle<R: Robot>(&mut self, robot: &mut R) -> Result<bool, LoopError<R::Error>> {
+        self.wait_next(robot)?;
+        robot.read(&mut self.frame).map_err(LoopError::Robot)?;
+        let out = self.guard.guard(&self.proposed, &self.frame);
+        self.proposed = out.targets;
+        self.write_targets(robot)?;
+        match self.lifecycle {
+            Lifecycle::Ramp => self.report.ramp_cycles += 1,
+            Lifecycle::Recover => self.report.recover_cycles += 1,
+            _ => self.report.stand_cycles += 1,
+        }
+        let f = out.flags | self.lifecycle.flag() | self.dry_flag();
+        self.count(f);
+        self.log(f, [0; 6], 0.0, 0);
+        if let Some(fault) = out.fault {
+            self.fault(fault);
+            return Ok(false);
         }
         Ok(true)
     }
@@ -467,8 +746,9 @@ impl<'a> ControlLoop<'a> {
     /// Hold the last safe targets for `hold_s` (faults are not re-checked: this is the
     /// safe behaviour itself).
     fn hold<R: Robot>(&mut self, robot: &mut R) -> Result<(), LoopError<R::Error>> {
+        self.lifecycle = Lifecycle::Hold;
         self.proposed = *self.guard.last_safe();
-        let n = (self.lc.hold_s * 1e9 / self.lc.period_ns as f64).round() as u64;
+        let n = self.cycles_of(self.lc.hold_s);
         for _ in 0..n {
             self.wait_next(robot)?;
             robot.read(&mut self.frame).map_err(LoopError::Robot)?;
@@ -532,14 +812,6 @@ impl<'a> ControlLoop<'a> {
         Ok(0)
     }
 
-    fn phase(&self, k_policy: u64) -> f32 {
-        if !(self.lc.clip_duration_s > 0.0) {
-            return 0.0;
-        }
-        let t = k_policy as f64 * self.lc.period_ns as f64 * 1e-9;
-        (t / self.lc.clip_duration_s).fract() as f32
-    }
-
     fn count(&mut self, f: u32) {
         let r = &mut self.report;
         r.nonfinite_cycles += u64::from(f & flags::NONFINITE != 0);
@@ -593,9 +865,7 @@ impl<'a> ControlLoop<'a> {
         self.report.compute = p(&self.compute);
         self.report.period_jitter = self.lc.wall_clock.then(|| p(&self.jitter));
         self.report.log_dropped = self.recorder.as_ref().map_or(0, |r| r.dropped());
-        if self.report.ended_by.is_empty() {
-            self.report.ended_by = "error";
-        }
+        self.report.ended_by = self.ended.unwrap_or(EndedBy::Error);
     }
 
     /// The cycle-time histogram so far (observe..record compute), for plots.
@@ -697,8 +967,14 @@ mod tests {
     }
 
     fn hold_policy() -> (RobotConfig, Policy) {
+        named_policy("hold.onnx")
+    }
+
+    fn named_policy(name: &str) -> (RobotConfig, Policy) {
         let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/policies/hold.onnx");
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/policies")
+            .join(name);
         let bytes = std::fs::read(&path).unwrap();
         let file = crate::policy::read_contract(&path, &bytes).unwrap();
         let expected = crate::contract::Contract::for_policy_file(&cfg, 0.01, &file);
@@ -710,21 +986,210 @@ mod tests {
         run_for(tape, cfg, policy, ramp_s, 0.05)
     }
 
+    /// An episode: ramp, `seconds` of policy (no clip), hold.
     fn run_for(tape: &mut Tape, cfg: &RobotConfig, policy: &mut Policy, ramp_s: f64, seconds: f64) -> LoopReport {
-        let guard = Guard::new(cfg, SafetyConfig::new(cfg, 0.01), &tape.pose);
         let lc = LoopConfig {
             period_ns: 10_000_000,
-            duration_ns: (seconds * 1e9) as u64,
+            duration_ns: 0,
+            kicks: 1,
+            kick_ns: (seconds * 1e9) as u64,
+            recover_s: 0.0,
+            stand_s: 0.0,
+            stand_after: false,
             ramp_s,
             hold_s: 0.05,
             dry_run: false,
             clip_duration_s: 0.0,
             wall_clock: false,
         };
+        run_lc(tape, cfg, policy, lc, None)
+    }
+
+    fn run_lc(
+        tape: &mut Tape,
+        cfg: &RobotConfig,
+        policy: &mut Policy,
+        lc: LoopConfig,
+        recorder: Option<&mut Recorder>,
+    ) -> LoopReport {
+        let guard = Guard::new(cfg, SafetyConfig::new(cfg, 0.01), &tape.pose);
         let builder = ObservationBuilder::new(cfg, crate::contract::TASK_BALL_OFFSET_M);
-        ControlLoop::new(cfg, policy, builder, guard, None, lc)
+        ControlLoop::new(cfg, policy, builder, guard, recorder, lc)
             .run(tape, &AtomicBool::new(false))
             .unwrap()
+    }
+
+    fn tape_at(pose: [f32; JOINT_COUNT]) -> Tape {
+        Tape {
+            t_ns: 0,
+            pose,
+            writes: Vec::new(),
+            enables: Vec::new(),
+            dead_joint: None,
+            imu_dies_at_ns: None,
+        }
+    }
+
+    /// The deployed kick with a 1.5 s clip: `kicks` kicks, 0.5 s ramp, 0.3 s recovery, 0.5 s
+    /// stands, `seconds` in all.
+    fn deployed(kicks: u32, seconds: f64) -> LoopConfig {
+        LoopConfig {
+            period_ns: 10_000_000,
+            duration_ns: (seconds * 1e9) as u64,
+            kicks,
+            kick_ns: 0,
+            recover_s: 0.3,
+            stand_s: 0.5,
+            stand_after: true,
+            ramp_s: 0.5,
+            hold_s: 0.05,
+            dry_run: false,
+            clip_duration_s: 1.5,
+            wall_clock: false,
+        }
+    }
+
+    /// The lifecycle phase of each logged cycle, and the logged clip phase.
+    fn logged(lc: LoopConfig, policy: &str) -> (LoopReport, Vec<(u32, f32)>, Tape) {
+        let (cfg, mut policy) = named_policy(policy);
+        let mut tape = tape_at(cfg.neutral_pose().map(|v| v as f32));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("run.log");
+        let header = crate::recorder::LogHeader {
+            joints: cfg.joint_names().map(String::from).collect(),
+            period_s: 0.01,
+            obs_layout: String::new(),
+            source: "test".into(),
+        };
+        let mut rec = Recorder::create(&path, &header).unwrap();
+        let report = run_lc(&mut tape, &cfg, &mut policy, lc, Some(&mut rec));
+        rec.finish().unwrap();
+        let log = crate::recorder::read_log(&path).unwrap();
+        let phases = [flags::RAMP, flags::KICK, flags::RECOVER, flags::STAND, flags::HOLD];
+        let rows = log
+            .records
+            .iter()
+            .map(|r| {
+                let f = phases.iter().copied().filter(|f| r.flags & f != 0).collect::<Vec<_>>();
+                assert_eq!(f.len(), 1, "cycle {}: one lifecycle flag, got {:#x}", r.cycle, r.flags);
+                (f[0], r.phase)
+            })
+            .collect();
+        (report, rows, tape)
+    }
+
+    /// Runs of equal lifecycle flags, in order, with their lengths.
+    fn segments(rows: &[(u32, f32)]) -> Vec<(u32, usize)> {
+        let mut out: Vec<(u32, usize)> = Vec::new();
+        for &(f, _) in rows {
+            match out.last_mut() {
+                Some((g, n)) if *g == f => *n += 1,
+                _ => out.push((f, 1)),
+            }
+        }
+        out
+    }
+
+    /// Regression (issue 11, item 2): the phase wrapped over the clip (`fract`), so the
+    /// deployed policy kicked again and again, and its first step saw phase T/clip where
+    /// training's standing starts see 0. One kick: the phase starts at 0, grows by T/clip
+    /// each cycle, stays below 1 and covers the clip; then the return and the stand.
+    #[test]
+    fn one_kick_runs_its_phase_from_zero_once_without_wrapping() {
+        let (report, rows, _) = logged(deployed(1, 4.0), "hold.onnx");
+        assert_eq!(report.ended_by, EndedBy::Completed, "{:?}", report.faults);
+        assert_eq!(report.kicks, 1);
+        let kick: Vec<f32> = rows.iter().filter(|r| r.0 == flags::KICK).map(|r| r.1).collect();
+        assert_eq!(kick.len() as u64, report.cycles);
+        assert_eq!(kick[0], 0.0, "the first policy step sees phase 0");
+        let dphase = 0.01 / 1.5;
+        for (i, w) in kick.windows(2).enumerate() {
+            assert!((w[1] - w[0] - dphase as f32).abs() < 1e-5, "step {i}: {} -> {}", w[0], w[1]);
+        }
+        let last = *kick.last().unwrap();
+        assert!(last < 1.0 && f64::from(last) + dphase >= 1.0 - 1e-5, "one whole pass: last {last}");
+        let seg: Vec<u32> = segments(&rows).iter().map(|s| s.0).collect();
+        assert_eq!(
+            seg,
+            [flags::RAMP, flags::KICK, flags::RECOVER, flags::STAND, flags::HOLD],
+            "ramp, one kick, recover, stand, hold"
+        );
+        // 4 s in all before the hold.
+        assert_eq!(
+            report.ramp_cycles + report.cycles + report.recover_cycles + report.stand_cycles,
+            400
+        );
+    }
+
+    /// `kicks: 2`: two kicks, each from a ramp, with a recovery and a stand between.
+    #[test]
+    fn two_kicks_kick_twice_with_a_stand_between() {
+        let (report, rows, _) = logged(deployed(2, 8.0), "hold.onnx");
+        assert_eq!(report.ended_by, EndedBy::Completed, "{:?}", report.faults);
+        assert_eq!(report.kicks, 2);
+        let seg = segments(&rows);
+        let kinds: Vec<u32> = seg.iter().map(|s| s.0).collect();
+        use flags::{HOLD, KICK, RAMP, RECOVER, STAND};
+        assert_eq!(kinds, [RAMP, KICK, RECOVER, STAND, RAMP, KICK, RECOVER, STAND, HOLD]);
+        assert_eq!(seg[1].1, 150);
+        assert_eq!(seg[5].1, 150);
+        assert_eq!(seg[3].1, 50, "the stand between is stand_s");
+        let second: Vec<f32> = rows.iter().filter(|r| r.0 == KICK).skip(150).map(|r| r.1).collect();
+        assert_eq!(second[0], 0.0, "the second kick starts at phase 0 too");
+    }
+
+    /// The return to the neutral stance goes through the guard: after a policy that
+    /// leaves the joints anywhere (a random MLP), every recovery and stand target is
+    /// within the limits and one guard step from the one before, and the stand is on
+    /// the neutral pose.
+    #[test]
+    fn every_recovery_target_passes_the_guard() {
+        let (cfg, mut policy) = named_policy("mlp_2x512.onnx");
+        let step = SafetyConfig::new(&cfg, 0.01).max_step_rad;
+        let neutral = cfg.neutral_pose().map(|v| v as f32);
+        let mut tape = tape_at(neutral);
+        let lc = LoopConfig {
+            recover_s: 0.0,
+            ..deployed(1, 5.0)
+        };
+        let report = run_lc(&mut tape, &cfg, &mut policy, lc, None);
+        assert_eq!(report.ended_by, EndedBy::Completed, "{:?}", report.faults);
+        let k0 = (report.ramp_cycles + report.cycles) as usize;
+        let k1 = k0 + report.recover_cycles as usize;
+        let moved = (0..JOINT_COUNT)
+            .map(|j| (tape.writes[k0 - 1][j] - neutral[j]).abs())
+            .fold(0.0, f32::max);
+        assert!(moved > 0.2, "the kick left the joints away from neutral ({moved} rad)");
+        assert!(report.recover_cycles > 1, "stretched to the rate limit");
+        for k in k0..tape.writes.len() {
+            let (w, prev) = (tape.writes[k], tape.writes[k - 1]);
+            for (j, jc) in cfg.joints.iter().enumerate() {
+                let d = (w[j] - prev[j]).abs();
+                assert!(d <= step[j] * (1.0 + 1e-6), "write {k}: {} moved {d} rad", jc.name);
+                assert!(w[j] >= jc.min_rad as f32 && w[j] <= jc.max_rad as f32, "{}", jc.name);
+            }
+        }
+        let clamped = Guard::new(&cfg, SafetyConfig::new(&cfg, 0.01), &neutral).clamp_to_limits(&neutral);
+        assert_eq!(tape.writes[k1 - 1], clamped, "the recovery ends on the neutral stance");
+        assert!(tape.writes[k1..].iter().all(|w| *w == clamped), "standing holds it");
+    }
+
+    /// A servo fault names its bus and servo ID in the structured field.
+    #[test]
+    fn a_servo_fault_carries_its_bus_and_servo_id() {
+        let (cfg, mut policy) = hold_policy();
+        let mut tape = tape_at(cfg.neutral_pose().map(|v| v as f32));
+        tape.dead_joint = Some(3);
+        let report = run_on(&mut tape, &cfg, &mut policy, 0.5);
+        assert_eq!(report.ended_by, EndedBy::Fault);
+        let f = report.fault.expect("the fault");
+        let j = &cfg.joints[3];
+        assert_eq!(f.kind, "no_pose");
+        assert_eq!(f.phase, Lifecycle::Start);
+        assert_eq!(f.joint.as_deref(), Some(j.name.as_str()));
+        assert_eq!(f.bus.as_deref(), Some(cfg.buses[j.bus].name.as_str()));
+        assert_eq!(f.servo_id, Some(j.id));
+        assert_eq!(f.text, report.faults[0]);
     }
 
     /// Regression (issue 14, defect 1): the ramp set its targets straight, around the
@@ -757,7 +1222,7 @@ mod tests {
                 imu_dies_at_ns: None,
             };
             let report = run_on(&mut tape, &cfg, &mut policy, ramp_s);
-            assert_eq!(report.ended_by, "duration", "ramp {ramp_s}: {:?}", report.faults);
+            assert_eq!(report.ended_by, EndedBy::Completed, "ramp {ramp_s}: {:?}", report.faults);
             assert!(report.faults.is_empty(), "{:?}", report.faults);
             let mut prev = far;
             for (k, w) in tape.writes.iter().enumerate() {
@@ -796,7 +1261,7 @@ mod tests {
             imu_dies_at_ns: None,
         };
         let report = run_on(&mut tape, &cfg, &mut policy, 0.5);
-        assert_eq!(report.ended_by, "fault");
+        assert_eq!(report.ended_by, EndedBy::Fault);
         assert!(
             report.faults[0].starts_with("start: joint LeftKneePitch"),
             "{:?}",
@@ -823,7 +1288,7 @@ mod tests {
             imu_dies_at_ns: Some(2_000_000_000),
         };
         let report = run_for(&mut tape, &cfg, &mut policy, 0.5, 10.0);
-        assert_eq!(report.ended_by, "fault", "{:?}", report.faults);
+        assert_eq!(report.ended_by, EndedBy::Fault, "{:?}", report.faults);
         assert!(
             report.faults[0].starts_with("imu: stale for 110 ms"),
             "{:?}",

@@ -57,6 +57,12 @@ pub mod flags {
     pub const IMU_STALE: u32 = 1 << 9;
     /// A foot board was stale or not finite this cycle.
     pub const FOOT_STALE: u32 = 1 << 10;
+    /// The policy's kick (one pass over the clip).
+    pub const KICK: u32 = 1 << 11;
+    /// The return to the neutral stance after a kick.
+    pub const RECOVER: u32 = 1 << 12;
+    /// Standing in the neutral stance (guarded).
+    pub const STAND: u32 = 1 << 13;
 }
 
 /// What is wrong with a sensor.

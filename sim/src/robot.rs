@@ -122,6 +122,9 @@ pub struct SimConfig {
     pub internal_iterations: usize,
     /// `sleep_until_ns` also waits for the wall clock (real-time mode).
     pub real_time: bool,
+    /// Hang the robot from its pelvis: the pelvis is a fixed body at its start pose
+    /// (nothing falls: a dry run on a stand).
+    pub hang_pelvis: bool,
 }
 
 impl Default for SimConfig {
@@ -144,6 +147,7 @@ impl Default for SimConfig {
             solver_iterations: 1,
             internal_iterations: 8,
             real_time: false,
+            hang_pelvis: false,
         }
     }
 }
@@ -337,8 +341,14 @@ impl SimRobot {
                 vec_to_rapier(&eig.eigenvalues),
                 crate::convert::rot_to_rapier(&frame),
             );
-            let h = world.bodies.insert(
+            // The pelvis (link 0) is fixed when hung: the rest hangs from it.
+            let builder = if sim.hang_pelvis && bodies.is_empty() {
+                RigidBodyBuilder::fixed()
+            } else {
                 RigidBodyBuilder::dynamic()
+            };
+            let h = world.bodies.insert(
+                builder
                     .pose(pose_to_rapier(pose))
                     .additional_mass_properties(mprops)
                     .can_sleep(false),

@@ -128,11 +128,18 @@ pub fn run(a: BenchLoopArgs) -> anyhow::Result<()> {
             let mut rec = Recorder::create(dir.join(if real_time { "rt.log" } else { "fast.log" }), &header)?;
             let lc = LoopConfig {
                 period_ns: (period_s * 1e9).round() as u64,
-                duration_ns: (seconds * 1e9).round() as u64,
+                // `seconds` of policy cycles in one stretch: a timing benchmark, so the
+                // phase input stays 0 (a kick is one pass over the clip, too short).
+                duration_ns: 0,
+                kicks: 1,
+                kick_ns: (seconds * 1e9).round() as u64,
+                recover_s: 0.0,
+                stand_s: 0.0,
+                stand_after: false,
                 ramp_s: 0.2,
                 hold_s: 0.0,
                 dry_run: false,
-                clip_duration_s: policy.contract().clip_duration_s,
+                clip_duration_s: 0.0,
                 wall_clock: real_time,
             };
             let builder = ObservationBuilder::new(&cfg, [0.3, 0.0, 0.0]);

@@ -20,7 +20,7 @@ use clap::Args;
 use marta_config::RobotConfig;
 use marta_runtime::boundary::{JointTargets, Robot, SensorFrame};
 use marta_runtime::contract::{Contract, ObservationBuilder, TASK_BALL_OFFSET_M};
-use marta_runtime::control::{ControlLoop, LoopConfig};
+use marta_runtime::control::{ControlLoop, EndedBy, LoopConfig};
 use marta_runtime::policy::Policy;
 use marta_runtime::safety::{Guard, SafetyConfig};
 use marta_sim::env::HIT_DISPLACEMENT_M;
@@ -56,7 +56,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 50)]
     pub episodes: usize,
     /// Seconds of policy per episode (after the ramp; default: the policy's clip
-    /// duration, one kick, or 2 s for a policy without a clip).
+    /// duration, one kick, or 2 s for a policy without a clip). An episode is one kick:
+    /// longer than the clip is refused (the phase never wraps).
     #[arg(long)]
     pub seconds: Option<f64>,
     /// Min-jerk ramp to the policy's start pose, s.
@@ -244,10 +245,21 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         seconds > 0.0 && seconds.is_finite(),
         "--seconds must be positive (an evaluation has an end)"
     );
+    ensure!(
+        !(contract.clip_duration_s > 0.0) || seconds <= contract.clip_duration_s + 0.5 / rate,
+        "--seconds {seconds} is longer than the policy's clip ({} s): an episode is one kick, whose phase never wraps",
+        contract.clip_duration_s
+    );
     let period_s = 1.0 / rate;
     let lc = LoopConfig {
         period_ns: (period_s * 1e9).round() as u64,
-        duration_ns: (seconds * 1e9).round() as u64,
+        // An episode: ramp, one kick of `seconds`, then the hold (no recovery, no stand).
+        duration_ns: 0,
+        kicks: 1,
+        kick_ns: (seconds * 1e9).round() as u64,
+        recover_s: 0.0,
+        stand_s: 0.0,
+        stand_after: false,
         ramp_s: a.ramp,
         hold_s: a.hold,
         dry_run: false,
@@ -350,7 +362,7 @@ fn episode(s: &Setup, policy: &mut Policy, i: usize) -> EpisodeResult {
     };
     let robot = SimRobot::with_model(s.cfg.clone(), s.model.clone(), sim)?;
     let start = s.probe.snapshot(&robot);
-    let cycles = (s.lc.ramp_s + s.lc.hold_s) / s.period_s + s.lc.duration_ns as f64 * 1e-9 / s.period_s;
+    let cycles = (s.lc.ramp_s + s.lc.hold_s) / s.period_s + s.lc.kick_ns as f64 * 1e-9 / s.period_s;
     let mut rec = Recording {
         robot,
         probe: s.probe,
@@ -493,7 +505,7 @@ fn summarise(a: &EvalArgs, rate: f64, seconds: f64, per_episode: Vec<EpisodeMetr
         pose_rmse_deg: finite(mean_std(per_episode.iter().filter_map(|m| m.pose_rmse_deg)).0),
         ankle_error_m: finite(mean_std(per_episode.iter().filter_map(|m| m.ankle_error_m)).0),
         chest_height_m: mean_std(per_episode.iter().map(|m| m.chest_height_m)).0,
-        faulted: per_episode.iter().filter(|m| m.ended_by != "duration").count(),
+        faulted: per_episode.iter().filter(|m| m.ended_by != EndedBy::Completed.as_str()).count(),
         rate_hz: rate,
         seconds,
         ramp_s: a.ramp,

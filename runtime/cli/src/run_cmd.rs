@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
 use marta_runtime::contract::ObservationBuilder;
-use marta_runtime::control::{ControlLoop, LoopConfig, LoopReport};
+use marta_runtime::control::{ControlLoop, EndedBy, LoopConfig, LoopReport};
 use marta_runtime::policy::Policy;
 use marta_runtime::recorder::{LogHeader, Recorder};
 use marta_runtime::rt::{self, RtOptions};
@@ -40,16 +40,29 @@ pub struct RunArgs {
     /// Control rate, Hz (default: the policy's own; a different one is refused).
     #[arg(long)]
     pub rate: Option<f64>,
-    /// Seconds of policy (after the ramp); 0 runs until SIGINT/SIGTERM.
+    /// Length of the whole run, s (ramp, kicks, recoveries, standing); 0 stands after the
+    /// last kick until SIGINT/SIGTERM.
     #[arg(long, default_value_t = 10.0)]
     pub seconds: f64,
+    /// Kicks: each a ramp to the start pose and one pass over the clip, then a return to
+    /// the neutral stance and a stand.
+    #[arg(long, default_value_t = 1)]
+    pub repeat: u32,
+    /// Stand between two kicks, s.
+    #[arg(long, default_value_t = 2.0)]
+    pub stand_s: f64,
+    /// Min-jerk return to the neutral stance after a kick, s (stretched to the guard's
+    /// rate limit).
+    #[arg(long, default_value_t = 1.0)]
+    pub recover: f64,
     /// Flight log file.
     #[arg(long)]
     pub log: Option<PathBuf>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
-    /// Never enable torque, never write targets.
+    /// Never enable torque, never write targets (in the simulator the robot hangs from its
+    /// pelvis).
     #[arg(long)]
     pub dry_run: bool,
     /// Min-jerk ramp to the policy's start pose, s.
@@ -88,15 +101,43 @@ struct RunSummary {
     log_records: u64,
     rt_warnings: Vec<String>,
     upright_at_end: Option<bool>,
+    /// Simulator: the torso's tilt from vertical at the end (noiseless IMU), deg.
+    tilt_at_end_deg: Option<f64>,
+    /// Simulator: how far the pelvis moved from its start, m.
+    pelvis_moved_m: Option<f64>,
 }
 
-/// Run `marta run`. A run that ended by a fault (or with any fault reported, a failed
-/// torque off included) prints its summary, then exits non-zero with the faults as the
-/// message.
+/// Most kicks one run may make.
+const MAX_REPEAT: u32 = 100;
+/// Longest stand between kicks, s.
+const MAX_STAND_S: f64 = 600.0;
+/// Longest return to the neutral stance, s.
+const MAX_RECOVER_S: f64 = 30.0;
+
+/// The process exit status of a run that ended by `e`: non-zero exactly when it ended by
+/// a fault or an error.
+pub fn exit_failed(e: EndedBy) -> bool {
+    e.failed()
+}
+
+/// Run `marta run`. A run that ended by a fault or an error (a failed torque off
+/// included) prints its summary, then exits non-zero with the faults as the message.
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let cfg = load_config(&a.config)?;
-    if a.seconds < 0.0 {
-        bail!("--seconds must be >= 0");
+    if !(a.seconds >= 0.0 && a.seconds.is_finite()) {
+        bail!("--seconds must be a finite number >= 0 (got {})", a.seconds);
+    }
+    if !(1..=MAX_REPEAT).contains(&a.repeat) {
+        bail!("--repeat must be 1 to {MAX_REPEAT} (got {})", a.repeat);
+    }
+    if !(a.stand_s >= 0.0 && a.stand_s <= MAX_STAND_S) {
+        bail!("--stand-s must be 0 to {MAX_STAND_S} s (got {})", a.stand_s);
+    }
+    if !(a.recover >= 0.0 && a.recover <= MAX_RECOVER_S) {
+        bail!("--recover must be 0 to {MAX_RECOVER_S} s (got {})", a.recover);
+    }
+    if !(a.ramp >= 0.0 && a.ramp.is_finite()) || !(a.hold >= 0.0 && a.hold.is_finite()) {
+        bail!("--ramp and --hold must be finite numbers >= 0 (got {} and {})", a.ramp, a.hold);
     }
     // Refused here, before torque is ever enabled.
     let LoadedPolicy {
@@ -121,6 +162,11 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let lc = LoopConfig {
         period_ns: (period_s * 1e9).round() as u64,
         duration_ns: (a.seconds * 1e9).round() as u64,
+        kicks: a.repeat,
+        kick_ns: 0,
+        recover_s: a.recover,
+        stand_s: a.stand_s,
+        stand_after: true,
         ramp_s: a.ramp,
         hold_s: a.hold,
         dry_run: a.dry_run,
@@ -140,7 +186,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let start: [f32; 25] = std::array::from_fn(|j| cfg.neutral_pose()[j] as f32);
     let guard = Guard::new(&cfg, SafetyConfig::new(&cfg, period_s), &start);
 
-    let (report, upright) = match a.robot {
+    let (report, end) = match a.robot {
         RobotKind::Sim => run_sim(&cfg, &mut policy, guard, recorder.as_mut(), lc, &a, &stop)?,
         RobotKind::Hardware => {
             let lc = LoopConfig { wall_clock: true, ..lc };
@@ -149,7 +195,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             let builder = ObservationBuilder::new(&cfg, marta_runtime::contract::TASK_BALL_OFFSET_M);
             let report =
                 ControlLoop::new(&cfg, &mut policy, builder, guard, recorder.as_mut(), lc).run(&mut robot, &stop)?;
-            (report, None)
+            (report, SimEnd::default())
         }
     };
     let log_records = match recorder {
@@ -169,16 +215,21 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         log: a.log.as_ref().map(|p| p.display().to_string()),
         log_records,
         rt_warnings,
-        upright_at_end: upright,
+        upright_at_end: end.upright,
+        tilt_at_end_deg: end.tilt_deg,
+        pelvis_moved_m: end.pelvis_moved_m,
     };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         let r = &summary.report;
         println!(
-            "{} cycles at {rate} Hz ({} ramp, {} hold), ended by {}, {} overruns, compute p50 {:.1} us p99 {:.1} us, inference p99 {:.1} us ({}), faults: {}",
+            "{} kick(s): {} policy cycles at {rate} Hz ({} ramp, {} recover, {} stand, {} hold), ended by {}, {} overruns, compute p50 {:.1} us p99 {:.1} us, inference p99 {:.1} us ({}), faults: {}",
+            r.kicks,
             r.cycles,
             r.ramp_cycles,
+            r.recover_cycles,
+            r.stand_cycles,
             r.hold_cycles,
             r.ended_by,
             r.overruns,
@@ -190,10 +241,19 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         );
     }
     let r = &summary.report;
-    if r.ended_by == "fault" || !r.faults.is_empty() {
+    if exit_failed(r.ended_by) {
         bail!("the run ended by {}: {}", r.ended_by, r.faults.join("; "));
     }
     Ok(())
+}
+
+/// Where the simulated robot ended (all `None` on the hardware).
+#[derive(Debug, Default)]
+struct SimEnd {
+    /// The pelvis within 0.15 m of its start height.
+    upright: Option<bool>,
+    tilt_deg: Option<f64>,
+    pelvis_moved_m: Option<f64>,
 }
 
 #[cfg(feature = "sim")]
@@ -205,17 +265,29 @@ fn run_sim(
     lc: LoopConfig,
     a: &RunArgs,
     stop: &AtomicBool,
-) -> anyhow::Result<(LoopReport, Option<bool>)> {
+) -> anyhow::Result<(LoopReport, SimEnd)> {
     let sim_cfg = marta_sim::SimConfig {
         seed: a.seed,
         real_time: a.real_time,
+        // A dry run never enables torque: on a stand, hung from the pelvis.
+        hang_pelvis: lc.dry_run,
         ..marta_sim::SimConfig::default()
     };
     let mut robot = marta_sim::SimRobot::new(Arc::new(cfg.clone()), sim_cfg)?;
     let builder = ObservationBuilder::new(cfg, marta_runtime::contract::TASK_BALL_OFFSET_M);
-    let z0 = robot.link_pose(0).translation.z;
+    let p0 = robot.link_pose(0).translation.vector;
     let report = ControlLoop::new(cfg, policy, builder, guard, recorder, lc).run(&mut robot, stop)?;
-    Ok((report, Some(robot.link_pose(0).translation.z > z0 - 0.15)))
+    let p1 = robot.link_pose(0).translation.vector;
+    let q = robot.imu_orientation();
+    let q = [q.w as f32, q.i as f32, q.j as f32, q.k as f32];
+    Ok((
+        report,
+        SimEnd {
+            upright: Some(p1.z > p0.z - 0.15),
+            tilt_deg: Some(f64::from(marta_runtime::safety::tilt_rad(&q)).to_degrees()),
+            pelvis_moved_m: Some((p1 - p0).norm()),
+        },
+    ))
 }
 
 #[cfg(not(feature = "sim"))]
@@ -227,6 +299,24 @@ fn run_sim(
     _: LoopConfig,
     _: &RunArgs,
     _: &AtomicBool,
-) -> anyhow::Result<(LoopReport, Option<bool>)> {
+) -> anyhow::Result<(LoopReport, SimEnd)> {
     bail!("this build of marta has no simulator (built without the `sim` feature)")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The exit status is non-zero exactly for a fault or an error: every value.
+    #[test]
+    fn the_exit_status_fails_exactly_for_fault_and_error() {
+        for (e, failed) in [
+            (EndedBy::Completed, false),
+            (EndedBy::Signal, false),
+            (EndedBy::Fault, true),
+            (EndedBy::Error, true),
+        ] {
+            assert_eq!(exit_failed(e), failed, "{e}");
+        }
+    }
 }
