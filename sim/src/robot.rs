@@ -122,8 +122,9 @@ pub struct SimConfig {
     pub internal_iterations: usize,
     /// `sleep_until_ns` also waits for the wall clock (real-time mode).
     pub real_time: bool,
-    /// Hang the robot from its pelvis: the pelvis is a fixed body at its start pose
-    /// (nothing falls: a dry run on a stand).
+    /// Hang the robot from its pelvis: the pelvis and the IMU's link (the torso) are
+    /// fixed bodies at their start poses, the limbs hang from them (nothing falls: a dry
+    /// run on a stand).
     pub hang_pelvis: bool,
 }
 
@@ -341,8 +342,11 @@ impl SimRobot {
                 vec_to_rapier(&eig.eigenvalues),
                 crate::convert::rot_to_rapier(&frame),
             );
-            // The pelvis (link 0) is fixed when hung: the rest hangs from it.
-            let builder = if sim.hang_pelvis && bodies.is_empty() {
+            // Hung: the pelvis (link 0) and the IMU's link (the torso, joined to the
+            // pelvis by the three hip joints) are fixed, as on a stand holding the trunk;
+            // the limbs hang from them.
+            let trunk = bodies.is_empty() || bodies.len() == self.model.imu.0;
+            let builder = if sim.hang_pelvis && trunk {
                 RigidBodyBuilder::fixed()
             } else {
                 RigidBodyBuilder::dynamic()

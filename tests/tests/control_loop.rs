@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use marta_runtime::boundary::{JointTargets, Robot, SensorFrame};
 use marta_runtime::contract::{Contract, ObservationBuilder, TASK_BALL_OFFSET_M};
-use marta_runtime::control::{ControlLoop, LoopConfig, LoopReport};
+use marta_runtime::control::{ControlLoop, EndedBy, LoopConfig, LoopReport};
 use marta_runtime::policy::Policy;
 use marta_runtime::recorder::{read_log, LogHeader, Recorder};
 use marta_runtime::safety::{flags, Guard, SafetyConfig};
@@ -128,6 +128,7 @@ struct Run {
     report: LoopReport,
     probe: Probe,
     log: Option<PathBuf>,
+    pelvis0: nalgebra::Isometry3<f64>,
     _dir: tempfile::TempDir,
 }
 
@@ -144,7 +145,13 @@ fn run_file(path: PathBuf, seconds: f64, dry_run: bool, push_at: Option<u64>, wa
     let period = file.control_period_s;
     let contract = Contract::for_policy_file(&cfg, period, &file);
     let mut policy = Policy::from_bytes(&path, &bytes, &contract).unwrap();
-    let sim = SimRobot::new(Arc::new(cfg.clone()), SimConfig::default()).unwrap();
+    // A dry run hangs the robot from its pelvis, as `marta run --dry-run` does.
+    let sim_cfg = SimConfig {
+        hang_pelvis: dry_run,
+        ..SimConfig::default()
+    };
+    let sim = SimRobot::new(Arc::new(cfg.clone()), sim_cfg).unwrap();
+    let pelvis0 = sim.link_pose(0);
     let mut probe = Probe::new(sim, warmup);
     probe.push_at = push_at;
     let dir = tempfile::tempdir().unwrap();
@@ -161,15 +168,18 @@ fn run_file(path: PathBuf, seconds: f64, dry_run: bool, push_at: Option<u64>, wa
     let builder = ObservationBuilder::new(&cfg, TASK_BALL_OFFSET_M);
     let lc = LoopConfig {
         period_ns: (period * 1e9).round() as u64,
-        duration_ns: (seconds * 1e9) as u64,
+        // An episode: the ramp, `seconds` of policy (at most one pass over the clip),
+        // the hold.
+        duration_ns: 0,
+        kicks: 1,
+        kick_ns: (seconds * 1e9) as u64,
+        recover_s: 0.0,
+        stand_s: 0.0,
+        stand_after: false,
         ramp_s: 0.5,
         hold_s: 0.3,
         dry_run,
-        clip_duration_s: if file.clip_duration_s > 0.0 {
-            file.clip_duration_s
-        } else {
-            1.5
-        },
+        clip_duration_s: file.clip_duration_s,
         wall_clock: false,
     };
     let stop = AtomicBool::new(false);
@@ -180,6 +190,7 @@ fn run_file(path: PathBuf, seconds: f64, dry_run: bool, push_at: Option<u64>, wa
     rec.finish().unwrap();
     Run {
         report,
+        pelvis0,
         probe,
         log: Some(log),
         _dir: dir,
@@ -192,7 +203,7 @@ fn a_hold_policy_keeps_marta_standing_without_allocating_per_cycle() {
     let r = run("hold.onnx", 10.0, false, None, 200);
     let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
     assert_eq!(r.report.cycles, 1000);
-    assert_eq!(r.report.ended_by, "duration");
+    assert_eq!(r.report.ended_by, EndedBy::Completed);
     assert!(r.report.faults.is_empty(), "{:?}", r.report.faults);
     assert_eq!(r.report.policy_backend, "native");
     let z = r.probe.sim.link_pose(0).translation.z;
@@ -245,7 +256,7 @@ fn a_nan_policy_is_held_at_the_last_safe_targets_and_is_a_fault() {
     for (name, backend) in [("nan_on_robot.onnx", "native"), ("nan_on_robot_tract.onnx", "tract")] {
         let r = run(name, 3.0, false, None, u64::MAX);
         assert_eq!(r.report.policy_backend, backend);
-        assert_eq!(r.report.ended_by, "fault", "{name}: {:?}", r.report);
+        assert_eq!(r.report.ended_by, EndedBy::Fault, "{name}: {:?}", r.report);
         assert_eq!(r.report.cycles, 1, "{name}");
         assert_eq!(r.report.nonfinite_cycles, 1, "{name}");
         assert!(
@@ -279,7 +290,7 @@ fn a_nan_policy_is_held_at_the_last_safe_targets_and_is_a_fault() {
 #[test]
 fn a_fall_stops_the_policy_holds_then_turns_torque_off() {
     let r = run("hold.onnx", 10.0, false, Some(120), u64::MAX);
-    assert_eq!(r.report.ended_by, "fault", "{:?}", r.report);
+    assert_eq!(r.report.ended_by, EndedBy::Fault, "{:?}", r.report);
     assert!(
         r.report.faults[0].starts_with("fall: torso tilted"),
         "{:?}",
@@ -293,8 +304,14 @@ fn a_fall_stops_the_policy_holds_then_turns_torque_off() {
 
 #[test]
 fn a_dry_run_never_enables_torque_nor_writes() {
-    // Torque off: the simulated robot sags, so keep it short (it may also end in a fall).
-    let r = run("hold.onnx", 0.3, true, None, u64::MAX);
+    // Regression (issue 11): torque off, the simulated robot fell after 2 cycles. Hung
+    // from its pelvis it stays where it was, the whole run.
+    let r = run("hold.onnx", 3.0, true, None, u64::MAX);
+    assert_eq!(r.report.ended_by, EndedBy::Completed, "{:?}", r.report.faults);
+    let p1 = r.probe.sim.link_pose(0);
+    let moved = (p1.translation.vector - r.pelvis0.translation.vector).norm();
+    assert!(moved < 1e-9, "the pelvis moved {moved} m");
+    assert!(p1.rotation.angle_to(&r.pelvis0.rotation) < 1e-9);
     assert!(r.probe.enables.is_empty(), "{:?}", r.probe.enables);
     assert_eq!(r.probe.writes, 0);
     assert!(!r.report.torque_enabled);

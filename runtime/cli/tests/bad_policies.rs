@@ -120,6 +120,7 @@ fn a_run_whose_policy_answers_nan_faults_and_exits_non_zero() {
         assert!(!err.contains("panicked"), "{err}");
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["ended_by"], "fault", "{file}: {v}");
+        assert_eq!(v["fault"]["kind"], "nonfinite", "{file}: {v}");
         assert_eq!(v["cycles"], 1, "{file}: the first NaN action is the fault");
         assert_eq!(v["torque_off_at_end"], true);
         assert!(v["hold_cycles"].as_u64().unwrap() > 0);

@@ -78,7 +78,7 @@ fn hold_policy_stands_and_is_deterministic() {
     for (i, e) in per.iter().enumerate() {
         assert_eq!(e["episode"], i);
         assert_eq!(e["seed"], i);
-        assert_eq!(e["ended_by"], "duration", "{e}");
+        assert_eq!(e["ended_by"], "completed", "{e}");
         assert_eq!(e["policy_cycles"], 100);
         assert_eq!(e["ramp_cycles"], 50);
         assert_eq!(e["hold_cycles"], 50);

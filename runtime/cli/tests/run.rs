@@ -54,6 +54,7 @@ fn sigint_holds_then_turns_torque_off_and_flushes_the_log() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["ended_by"], "signal", "{v}");
+    assert!(v["fault"].is_null(), "{v}");
     assert_eq!(v["torque_off_at_end"], true);
     assert!(v["hold_cycles"].as_u64().unwrap() > 0);
     let l = marta_runtime::recorder::read_log(&log).unwrap();
@@ -145,4 +146,80 @@ fn log_export_writes_mcap_and_csv() {
     let bytes = std::fs::read(&mcap).unwrap();
     assert_eq!(&bytes[..8], b"\x89MCAP0\r\n", "MCAP magic");
     assert_eq!(&bytes[bytes.len() - 8..], b"\x89MCAP0\r\n", "MCAP footer magic");
+}
+
+/// The deployed kick's lifecycle on the simulator, with a clip-less policy: ramp, the
+/// policy, and `--seconds` is the whole run; it completes with exit 0 and no fault.
+#[test]
+fn a_completed_run_exits_zero() {
+    let out = marta()
+        .args(["run", "--seconds", "1.5", "--ramp", "0.3", "--json", "--policy"])
+        .arg(policy("hold.onnx"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["ended_by"], "completed", "{v}");
+    assert!(v["fault"].is_null(), "{v}");
+    let total: u64 = ["ramp_cycles", "cycles", "recover_cycles", "stand_cycles"]
+        .iter()
+        .map(|k| v[k].as_u64().unwrap())
+        .sum();
+    assert_eq!(total, 150, "--seconds is the whole run: {v}");
+}
+
+/// `--repeat 2` with the shipped kick: two kicks (each one pass over its clip), a
+/// recovery and a stand after each. A dry run (hung, nothing written), so that what is
+/// counted is the lifecycle, not whether the policy stands after its kick.
+#[test]
+fn repeat_2_kicks_twice() {
+    let out = marta()
+        .args([
+            "run", "--dry-run", "--seconds", "8", "--repeat", "2", "--stand-s", "1", "--json", "--policy",
+        ])
+        .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../policies/kick.onnx"))
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(out.status.success(), !matches!(v["ended_by"].as_str(), Some("fault" | "error")), "{v}");
+    assert_eq!(v["ended_by"], "completed", "{v}");
+    assert_eq!(v["kicks"], 2, "{v}");
+    // 1.53 s at 25 Hz: 39 policy steps per kick (phase 0 .. 38/38.25).
+    assert_eq!(v["cycles"], 78, "{v}");
+}
+
+/// A dry run in the simulator: the robot hangs from its pelvis (nothing falls), torque
+/// is never enabled, it completes.
+#[test]
+fn a_dry_run_in_the_simulator_hangs_from_the_pelvis() {
+    let out = marta()
+        .args(["run", "--dry-run", "--seconds", "3", "--json", "--policy"])
+        .arg(policy("hold.onnx"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["ended_by"], "completed", "{v}");
+    assert_eq!(v["torque_enabled"], false, "{v}");
+    assert!(v["pelvis_moved_m"].as_f64().unwrap() < 1e-9, "{v}");
+}
+
+/// Bad lifecycle arguments are one clear line and a non-zero exit.
+#[test]
+fn bad_repeat_and_stand_are_refused() {
+    for (args, what) in [
+        (vec!["--repeat", "0"], "--repeat must be 1 to 100"),
+        (vec!["--stand-s", "nan"], "--stand-s must be 0 to 600"),
+        (vec!["--recover=-1"], "--recover must be 0 to 30"),
+    ] {
+        let out = marta()
+            .args(["run", "--policy"])
+            .arg(policy("hold.onnx"))
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(what), "{args:?}: {err}");
+    }
 }
