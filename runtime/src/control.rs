@@ -1104,10 +1104,18 @@ mod tests {
         assert_eq!(kick[0], 0.0, "the first policy step sees phase 0");
         let dphase = 0.01 / 1.5;
         for (i, w) in kick.windows(2).enumerate() {
-            assert!((w[1] - w[0] - dphase as f32).abs() < 1e-5, "step {i}: {} -> {}", w[0], w[1]);
+            assert!(
+                (w[1] - w[0] - dphase as f32).abs() < 1e-5,
+                "step {i}: {} -> {}",
+                w[0],
+                w[1]
+            );
         }
         let last = *kick.last().unwrap();
-        assert!(last < 1.0 && f64::from(last) + dphase >= 1.0 - 1e-5, "one whole pass: last {last}");
+        assert!(
+            last < 1.0 && f64::from(last) + dphase >= 1.0 - 1e-5,
+            "one whole pass: last {last}"
+        );
         let seg: Vec<u32> = segments(&rows).iter().map(|s| s.0).collect();
         assert_eq!(
             seg,
@@ -1222,7 +1230,12 @@ mod tests {
                 imu_dies_at_ns: None,
             };
             let report = run_on(&mut tape, &cfg, &mut policy, ramp_s);
-            assert_eq!(report.ended_by, EndedBy::Completed, "ramp {ramp_s}: {:?}", report.faults);
+            assert_eq!(
+                report.ended_by,
+                EndedBy::Completed,
+                "ramp {ramp_s}: {:?}",
+                report.faults
+            );
             assert!(report.faults.is_empty(), "{:?}", report.faults);
             let mut prev = far;
             for (k, w) in tape.writes.iter().enumerate() {

@@ -246,7 +246,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         "--seconds must be positive (an evaluation has an end)"
     );
     ensure!(
-        !(contract.clip_duration_s > 0.0) || seconds <= contract.clip_duration_s + 0.5 / rate,
+        contract.clip_duration_s <= 0.0 || seconds <= contract.clip_duration_s + 0.5 / rate,
         "--seconds {seconds} is longer than the policy's clip ({} s): an episode is one kick, whose phase never wraps",
         contract.clip_duration_s
     );
@@ -505,7 +505,10 @@ fn summarise(a: &EvalArgs, rate: f64, seconds: f64, per_episode: Vec<EpisodeMetr
         pose_rmse_deg: finite(mean_std(per_episode.iter().filter_map(|m| m.pose_rmse_deg)).0),
         ankle_error_m: finite(mean_std(per_episode.iter().filter_map(|m| m.ankle_error_m)).0),
         chest_height_m: mean_std(per_episode.iter().map(|m| m.chest_height_m)).0,
-        faulted: per_episode.iter().filter(|m| m.ended_by != EndedBy::Completed.as_str()).count(),
+        faulted: per_episode
+            .iter()
+            .filter(|m| m.ended_by != EndedBy::Completed.as_str())
+            .count(),
         rate_hz: rate,
         seconds,
         ramp_s: a.ramp,

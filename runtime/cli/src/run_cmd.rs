@@ -52,8 +52,10 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 2.0)]
     pub stand_s: f64,
     /// Min-jerk return to the neutral stance after a kick, s (stretched to the guard's
-    /// rate limit).
-    #[arg(long, default_value_t = 1.0)]
+    /// rate limit). Short by default: the shipped kick ends off balance, and of 10 s runs
+    /// on seeds 0-4 a 1 s return stood in none, the rate limit's shortest (about 0.5 s)
+    /// in 2.
+    #[arg(long, default_value_t = 0.5)]
     pub recover: f64,
     /// Flight log file.
     #[arg(long)]
@@ -136,8 +138,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if !(a.recover >= 0.0 && a.recover <= MAX_RECOVER_S) {
         bail!("--recover must be 0 to {MAX_RECOVER_S} s (got {})", a.recover);
     }
-    if !(a.ramp >= 0.0 && a.ramp.is_finite()) || !(a.hold >= 0.0 && a.hold.is_finite()) {
-        bail!("--ramp and --hold must be finite numbers >= 0 (got {} and {})", a.ramp, a.hold);
+    let non_negative = |v: f64| v >= 0.0 && v.is_finite();
+    if !non_negative(a.ramp) || !non_negative(a.hold) {
+        bail!(
+            "--ramp and --hold must be finite numbers >= 0 (got {} and {})",
+            a.ramp,
+            a.hold
+        );
     }
     // Refused here, before torque is ever enabled.
     let LoadedPolicy {

@@ -175,13 +175,26 @@ fn a_completed_run_exits_zero() {
 fn repeat_2_kicks_twice() {
     let out = marta()
         .args([
-            "run", "--dry-run", "--seconds", "8", "--repeat", "2", "--stand-s", "1", "--json", "--policy",
+            "run",
+            "--dry-run",
+            "--seconds",
+            "8",
+            "--repeat",
+            "2",
+            "--stand-s",
+            "1",
+            "--json",
+            "--policy",
         ])
         .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../policies/kick.onnx"))
         .output()
         .unwrap();
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(out.status.success(), !matches!(v["ended_by"].as_str(), Some("fault" | "error")), "{v}");
+    assert_eq!(
+        out.status.success(),
+        !matches!(v["ended_by"].as_str(), Some("fault" | "error")),
+        "{v}"
+    );
     assert_eq!(v["ended_by"], "completed", "{v}");
     assert_eq!(v["kicks"], 2, "{v}");
     // 1.53 s at 25 Hz: 39 policy steps per kick (phase 0 .. 38/38.25).
