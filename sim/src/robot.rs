@@ -122,6 +122,10 @@ pub struct SimConfig {
     pub internal_iterations: usize,
     /// `sleep_until_ns` also waits for the wall clock (real-time mode).
     pub real_time: bool,
+    /// Hang the robot from its pelvis: the pelvis and the IMU's link (the torso) are
+    /// fixed bodies at their start poses, the limbs hang from them (nothing falls: a dry
+    /// run on a stand).
+    pub hang_pelvis: bool,
 }
 
 impl Default for SimConfig {
@@ -144,6 +148,7 @@ impl Default for SimConfig {
             solver_iterations: 1,
             internal_iterations: 8,
             real_time: false,
+            hang_pelvis: false,
         }
     }
 }
@@ -337,8 +342,17 @@ impl SimRobot {
                 vec_to_rapier(&eig.eigenvalues),
                 crate::convert::rot_to_rapier(&frame),
             );
-            let h = world.bodies.insert(
+            // Hung: the pelvis (link 0) and the IMU's link (the torso, joined to the
+            // pelvis by the three hip joints) are fixed, as on a stand holding the trunk;
+            // the limbs hang from them.
+            let trunk = bodies.is_empty() || bodies.len() == self.model.imu.0;
+            let builder = if sim.hang_pelvis && trunk {
+                RigidBodyBuilder::fixed()
+            } else {
                 RigidBodyBuilder::dynamic()
+            };
+            let h = world.bodies.insert(
+                builder
                     .pose(pose_to_rapier(pose))
                     .additional_mass_properties(mprops)
                     .can_sleep(false),
