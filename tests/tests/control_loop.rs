@@ -261,20 +261,22 @@ fn the_shipped_kick_runs_its_clip_without_allocating_per_cycle() {
 
 /// A policy whose contract carries a gain schedule (`stiff_hold.onnx`: the legs at P = 160
 /// from 0.4 s to 1.0 s of its 1.5 s clip): the loop writes the configured gains for the
-/// ramp, each change of the schedule over two passes of the clip, and ends on the
-/// configured gains for the hold; the simulated servos run the stiff phase; no allocation.
+/// ramp, each change of the schedule over the one pass of the clip (a deployed kick never
+/// wraps), and ends on the configured gains for the hold; the simulated servos run the
+/// stiff phase; no allocation.
 #[test]
 fn the_contracts_gain_schedule_is_written_on_each_change_only() {
     let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
     let configured = marta_runtime::gains::configured_p_gains(&cfg);
     let before = ALLOCATIONS.load(Ordering::Relaxed);
+    // Asked for 3 s of policy: the kick is one pass over the 1.5 s clip all the same.
     let r = run("stiff_hold.onnx", 3.0, false, None, 10);
     let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
-    assert_eq!(r.report.ended_by, "duration");
-    // Ramp: configured. Clip 1: 0.4 s stiff, 1.0 s configured. Clip 2 (wraps at 1.5 s, still
-    // configured): 1.9 s stiff, 2.5 s configured. Hold: configured, already written.
-    assert_eq!(r.report.gain_writes, 5);
-    assert_eq!(r.probe.gain_writes, 5);
+    assert_eq!(r.report.ended_by, EndedBy::Completed);
+    // Ramp: configured. The clip: 0.4 s stiff, 1.0 s configured. Hold: configured, already
+    // written. (Had the phase wrapped, 1.9 s and 2.5 s would have written twice more.)
+    assert_eq!(r.report.gain_writes, 3);
+    assert_eq!(r.probe.gain_writes, 3);
     assert_eq!(r.probe.last_gains, Some(configured));
     let knee = cfg.joint_index("LeftKneePitch").unwrap();
     let toe = cfg.joint_index("LeftFingersPitch").unwrap();
