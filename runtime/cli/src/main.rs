@@ -241,13 +241,14 @@ mod tests {
         .contains(&t)
     }
 
-    /// The command line for one argument's value, with a placeholder for each required one.
+    /// The command line for one argument's value, with a placeholder for each required one
+    /// and each positional (a positional may be required only unless another is given).
     fn argv(path: &[String], cmd: &clap::Command, arg: &clap::Arg, value: &str) -> Vec<String> {
         let mut v = vec!["marta".to_string()];
         v.extend(path.iter().cloned());
         for other in cmd
             .get_arguments()
-            .filter(|a| a.is_required_set() && a.get_id() != arg.get_id())
+            .filter(|a| (a.is_required_set() || a.is_positional()) && a.get_id() != arg.get_id())
         {
             match other.get_long() {
                 Some(l) => v.extend([format!("--{l}"), "x".into()]),

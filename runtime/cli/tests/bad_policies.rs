@@ -98,7 +98,9 @@ fn a_bad_rate_is_refused_by_check_and_run_with_the_same_line() {
             .output()
             .unwrap();
         let (a, b) = (error_line("check", &check), error_line("run", &run));
-        assert!(a.contains("Hz is outside (0, 1000] Hz"), "--rate {rate}: {a}");
+        // Refused by the shared argument parser, before any file is read (the loader's own
+        // rate check, `check_rate_hz`, stays behind it for rates from a file).
+        assert!(a.contains("'--rate <RATE>'") && a.contains("[1, 1000]"), "--rate {rate}: {a}");
         assert_eq!(a, b, "--rate {rate}");
     }
 }

@@ -768,6 +768,14 @@ mod tests {
     fn toy_with_gains(cfg: &RobotConfig) -> (ReferenceMotion, GainProfile) {
         let mut r = toy();
         r.meta.joint_names = cfg.joint_names().map(str::to_string).collect();
+        // A reference this robot accepts: its hash, and angles within the limits.
+        r.meta.robot_config_fnv1a64 = marta_runtime::contract::robot_hash(cfg);
+        let neutral = cfg.neutral_pose();
+        let mut frames = r.frames.clone();
+        for f in &mut frames {
+            f.q = neutral;
+        }
+        let r = ReferenceMotion::new(r.meta.clone(), frames).unwrap();
         let mut g = GainProfile::constant(cfg);
         let mut stiff = g.phases[0].clone();
         stiff.name = "single_support".into();
