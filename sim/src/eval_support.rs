@@ -15,6 +15,19 @@ use crate::{SimError, SimRobot};
 /// [`crate::env::EnvConfig::fall_fraction`]'s default).
 pub const FALL_FRACTION: f64 = 0.6;
 
+/// Upright: the torso's tilt from its standing vertical stays below this, deg.
+pub const UPRIGHT_MAX_TILT_DEG: f64 = 20.0;
+/// Upright: every fall link at least this fraction of its standing height.
+pub const UPRIGHT_MIN_FALL_RATIO: f64 = 0.8;
+
+/// THE definition of "upright" at the end of an episode (after its hold): the torso
+/// tilted less than [`UPRIGHT_MAX_TILT_DEG`] and every fall link at least
+/// [`UPRIGHT_MIN_FALL_RATIO`] of its standing height. Stricter than the training
+/// environment's fall ([`FALL_FRACTION`], which ends an episode early). NaN is not upright.
+pub fn is_upright(s: &Snapshot) -> bool {
+    s.tilt_rad.to_degrees() < UPRIGHT_MAX_TILT_DEG && s.min_fall_ratio >= UPRIGHT_MIN_FALL_RATIO
+}
+
 /// The robot's true state at one instant, as `marta eval` records it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Snapshot {
@@ -140,5 +153,36 @@ mod tests {
         assert!(s.foot_ball_m > 0.0 && s.foot_ball_m.is_finite(), "{}", s.foot_ball_m);
         assert!((s.torso_z_m - probe.torso_standing_height_m()).abs() < 0.002);
         assert!(s.ankles[0][1] > s.ankles[1][1], "left ankle is at +y");
+        assert!(is_upright(&s));
+    }
+
+    #[test]
+    fn upright_is_strict_and_fails_on_nan() {
+        let cfg = Arc::new(marta_config::load(marta_config::default_config_path()).unwrap());
+        let robot = SimRobot::new(cfg.clone(), SimConfig::default()).unwrap();
+        let probe = EvalProbe::new(&cfg, robot.model()).unwrap();
+        let s = probe.snapshot(&robot);
+        let tilted = Snapshot {
+            tilt_rad: (UPRIGHT_MAX_TILT_DEG + 0.1).to_radians(),
+            ..s
+        };
+        assert!(!is_upright(&tilted));
+        let low = Snapshot {
+            min_fall_ratio: UPRIGHT_MIN_FALL_RATIO - 0.01,
+            ..s
+        };
+        assert!(!is_upright(&low));
+        // Below the old 45 deg / 0.6 definition of `marta eval`, still not upright here.
+        let leaning = Snapshot {
+            tilt_rad: 30f64.to_radians(),
+            min_fall_ratio: 0.7,
+            ..s
+        };
+        assert!(!is_upright(&leaning));
+        assert!(!is_upright(&Snapshot { tilt_rad: f64::NAN, ..s }));
+        assert!(!is_upright(&Snapshot {
+            min_fall_ratio: f64::NAN,
+            ..s
+        }));
     }
 }

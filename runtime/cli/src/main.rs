@@ -25,6 +25,8 @@ mod log_cmd;
 #[cfg(feature = "sim")]
 mod log_plot;
 #[cfg(feature = "sim")]
+mod motion_anim;
+#[cfg(feature = "sim")]
 mod motion_cmd;
 #[cfg(feature = "sim")]
 mod plot;

@@ -2,10 +2,13 @@
 //!
 //! ```text
 //! marta motion retarget --clip deepmimic-kick|<humanoid3d_*.txt>|<joints1_rot_output.json>
+//!                       [--method ik|balanced] [--kick-foot auto|left|right]
 //!                       [--procedure 1|2] [--scale leg|none|<factor>] [--pelvis-travel 0.5|none]
 //!                       [--mirror auto|never|always] [--fps 25] [--skeleton humanoid3d.txt] --out ref.json
 //! marta motion plot     --ref ref.json --out plot.png
-//! marta motion replay   --ref ref.json [--seconds S] [--dt 0.01] [--json]
+//! marta motion replay   --ref ref.json [--episodes 50] [--seed 0] [--threads 2] [--json]
+//!                       (open-loop through the servo model; --kinematic [--seconds S] [--dt 0.01]
+//!                       teleports the robot through the reference instead)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -31,9 +34,28 @@ pub enum MotionCommand {
     /// Draw a reference: top view of the pelvis and ankles (thesis Fig. 27, 33), side
     /// view of the kicking ankle, joint angles against time.
     Plot(PlotArgs),
-    /// Teleport the simulated robot through a reference and report foot heights and
-    /// how far its ankles are from the reference's.
+    /// Play a reference open-loop through the simulator's servo model over seeded
+    /// episodes (ramp, clip, ramp back, 2 s hold) and report upright, hit, ball travel,
+    /// pose RMSE and the CoM margin; `--kinematic` teleports the robot instead.
     Replay(ReplayArgs),
+    /// GIF of one open-loop replay in the simulator (side and top view) next to the
+    /// clip's human skeleton.
+    Animate(crate::motion_anim::AnimateArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum MethodArg {
+    /// Per-joint inverse kinematics of every frame (the DeepMimic reference's method).
+    Ik,
+    /// The balancing optimisation (support foot fixed, CoM over the pads, servo speeds).
+    Balanced,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum KickFootArg {
+    Auto,
+    Left,
+    Right,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -71,9 +93,17 @@ pub struct RetargetArgs {
     /// Pelvis travel along x from the first to the last frame, m, or `none` (thesis 5.3: 0.5).
     #[arg(long, default_value = "0.5")]
     pelvis_travel: String,
-    /// Mirror a left-footed kick (auto), never, or always.
+    /// Mirror a left-footed kick (auto), never, or always (`ik` only: `balanced`
+    /// always mirrors a left-footed kick).
     #[arg(long, value_enum, default_value_t = MirrorArg::Auto)]
     mirror: MirrorArg,
+    /// `ik`: per-joint IK (scale, travel and mirror options apply); `balanced`: the
+    /// optimisation that Marta can perform open-loop.
+    #[arg(long, value_enum, default_value_t = MethodArg::Ik)]
+    method: MethodArg,
+    /// The kicking foot (`balanced`): found from the motion, or given.
+    #[arg(long, value_enum, default_value_t = KickFootArg::Auto)]
+    kick_foot: KickFootArg,
     /// Where to write the reference.
     #[arg(long)]
     out: PathBuf,
@@ -108,10 +138,23 @@ pub struct ReplayArgs {
     /// The reference motion.
     #[arg(long = "ref")]
     reference: PathBuf,
-    /// Seconds to replay (default: one cycle; longer spans loop with the pelvis offset).
+    /// Episodes of the open-loop replay (episode i uses seed + i).
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Seed of episode 0.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Threads of the open-loop replay.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Teleport the robot through the reference (no physics) instead.
+    #[arg(long)]
+    kinematic: bool,
+    /// `--kinematic`: seconds to replay (default: one cycle; longer spans loop with the
+    /// pelvis offset).
     #[arg(long)]
     seconds: Option<f64>,
-    /// Sample period, s.
+    /// `--kinematic`: sample period, s.
     #[arg(long, default_value_t = 0.01)]
     dt: f64,
     /// Print the report as JSON.
@@ -125,6 +168,7 @@ pub fn run(cmd: MotionCommand) -> anyhow::Result<()> {
         MotionCommand::Retarget(a) => retarget(a),
         MotionCommand::Plot(a) => plot(&a),
         MotionCommand::Replay(a) => replay(a),
+        MotionCommand::Animate(a) => crate::motion_anim::animate(&a),
     }
 }
 
@@ -229,7 +273,25 @@ fn retarget(a: RetargetArgs) -> anyhow::Result<()> {
         },
         ..motion::RetargetOptions::default()
     };
-    let r = motion::retarget(&clip, &cfg, &model, &opts)?;
+    let r = match a.method {
+        MethodArg::Ik => motion::retarget(&clip, &cfg, &model, &opts)?,
+        MethodArg::Balanced => {
+            let b = motion::balance::retarget_balanced(
+                &clip,
+                &cfg,
+                &model,
+                &motion::balance::BalanceOptions {
+                    procedure: opts.procedure,
+                    kick_foot: match a.kick_foot {
+                        KickFootArg::Auto => motion::events::KickFoot::Auto,
+                        KickFootArg::Left => motion::events::KickFoot::Given(motion::events::Foot::Left),
+                        KickFootArg::Right => motion::events::KickFoot::Given(motion::events::Foot::Right),
+                    },
+                },
+            )?;
+            b.reference
+        }
+    };
     r.save(&a.out)?;
     let info = &r.meta.retarget;
     let clamped: Vec<(String, usize, f64)> = cfg
@@ -280,6 +342,9 @@ fn retarget(a: RetargetArgs) -> anyhow::Result<()> {
 fn replay(a: ReplayArgs) -> anyhow::Result<()> {
     let cfg = Arc::new(load_config(&a.config)?);
     let r = ReferenceMotion::load(&a.reference)?;
+    if !a.kinematic {
+        return open_loop(&a, &r, cfg);
+    }
     let rep = motion::replay::replay(&r, cfg, a.dt, a.seconds)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
@@ -297,6 +362,33 @@ fn replay(a: ReplayArgs) -> anyhow::Result<()> {
             rep.max_ankle_error_vs_fk_m[0],
             rep.max_ankle_error_vs_fk_m[1],
             rep.max_joint_readback_error_rad
+        );
+    }
+    Ok(())
+}
+
+fn open_loop(a: &ReplayArgs, r: &ReferenceMotion, cfg: Arc<marta_config::RobotConfig>) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let rep = motion::replay::open_loop(r, cfg, a.episodes, a.seed, a.threads)?;
+    let wall = started.elapsed().as_secs_f64();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        println!(
+            "{}: open-loop over {} episodes (seeds {}..{}): upright {:.0} %, hit {:.0} %, ball travel {:.3} m, pose RMSE {:.1} deg, min CoM margin {:.1} mm, time scale {:.2}, gain profile {}; {:.1} s of simulation each, {:.1} s wall",
+            rep.clip,
+            rep.episodes,
+            rep.seed,
+            rep.seed + rep.episodes as u64 - 1,
+            rep.upright_pct,
+            rep.hit_pct,
+            rep.ball_travel_m,
+            rep.pose_rmse_deg,
+            rep.min_com_margin_m * 1e3,
+            rep.time_scale,
+            if rep.gain_profile { "applied" } else { "none (configured gains)" },
+            rep.episode_s,
+            wall
         );
     }
     Ok(())

@@ -21,7 +21,9 @@
 //! Frames: world z up, x forward (the player-ball line after retargeting), y left; SI
 //! units, radians. Joint angles are in THE joint order of `marta.toml`.
 
+pub mod balance;
 pub mod deepmimic;
+pub mod events;
 pub mod ik;
 pub mod keypoints;
 pub mod reference;

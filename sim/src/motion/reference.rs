@@ -99,6 +99,9 @@ pub struct RetargetInfo {
     pub clamped_frames: Vec<usize>,
     /// Per joint: the largest amount the IK angle went past a limit, rad.
     pub clamp_excess_max_rad: Vec<f64>,
+    /// What the balanced (optimising) retarget did and held; absent for the per-joint IK.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub balance: Option<super::balance::BalanceInfo>,
 }
 
 /// One frame of a reference.
@@ -603,6 +606,7 @@ mod tests {
             ball_m: [0.3, 0.0, 0.11],
             clamped_frames: vec![0; JOINT_COUNT],
             clamp_excess_max_rad: vec![0.0; JOINT_COUNT],
+            balance: None,
         }
     }
 

@@ -135,3 +135,267 @@ pub fn replay(
     }
     Ok(r)
 }
+
+// ---- open-loop feasibility -----------------------------------------------------------
+
+/// Control period of the open-loop replay, s (the deployed loop's 50 Hz).
+pub const OPEN_LOOP_PERIOD_S: f64 = 0.02;
+/// Min-jerk ramp from standing to the first frame, and from the last back to standing, s.
+pub const OPEN_LOOP_RAMP_S: f64 = 1.0;
+/// Hold at the neutral pose after the return ramp, before "upright" is judged, s.
+pub const OPEN_LOOP_HOLD_S: f64 = 2.0;
+/// Initial-state spread: each joint starts off its neutral angle by a normal draw of this
+/// standard deviation, rad (0.5 degree), on top of the simulator's sensor noise.
+pub const INITIAL_JOINT_SPREAD_RAD: f64 = 0.0087;
+
+/// One open-loop episode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OpenLoopEpisode {
+    /// Episode index.
+    pub episode: usize,
+    /// Simulator seed.
+    pub seed: u64,
+    /// Upright after the hold ([`crate::eval_support::is_upright`]).
+    pub upright: bool,
+    /// The ball moved more than [`crate::env::HIT_DISPLACEMENT_M`].
+    pub hit: bool,
+    /// Ball's horizontal travel at the end, m.
+    pub ball_travel_m: f64,
+    /// Joint-angle RMSE against the reference over the clip, deg.
+    pub pose_rmse_deg: f64,
+    /// Torso tilt at the end, deg.
+    pub tilt_deg: f64,
+    /// Lowest fall-link height ratio at the end.
+    pub min_fall_ratio: f64,
+    /// Largest torso tilt over the episode, deg.
+    pub max_tilt_deg: f64,
+    /// Episode time at which the torso first tilted past the upright bound, s.
+    pub tilted_at_s: Option<f64>,
+}
+
+/// What [`open_loop`] measured over its episodes.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OpenLoopReport {
+    /// Clip id.
+    pub clip: String,
+    /// Episodes.
+    pub episodes: usize,
+    /// Seed of episode 0 (episode i: seed + i).
+    pub seed: u64,
+    /// Per cent of episodes upright after the hold.
+    pub upright_pct: f64,
+    /// Per cent of episodes that moved the ball.
+    pub hit_pct: f64,
+    /// Mean ball travel, m.
+    pub ball_travel_m: f64,
+    /// Mean joint-angle RMSE over the clip, deg.
+    pub pose_rmse_deg: f64,
+    /// The reference's CoM margin per frame (from its retarget record; empty for a
+    /// reference without one), m.
+    pub com_margin_m: Vec<f64>,
+    /// Smallest of `com_margin_m` (NaN without one), m.
+    pub min_com_margin_m: f64,
+    /// The reference's swing time scale (1 without a balance record).
+    pub time_scale: f64,
+    /// Whether the reference's gain profile was applied (else the configured gains).
+    pub gain_profile: bool,
+    /// Simulated seconds per episode.
+    pub episode_s: f64,
+    /// Per episode.
+    pub per_episode: Vec<OpenLoopEpisode>,
+}
+
+fn min_jerk(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+}
+
+/// One open-loop episode: the reference's joint angles as servo targets at
+/// [`OPEN_LOOP_PERIOD_S`]: standing -> min-jerk ramp to the first frame -> the clip ->
+/// ramp back to the neutral pose -> hold; the reference's gain profile written to the
+/// servos at each phase change inside the clip, the configured gains outside it.
+pub fn open_loop_episode(
+    reference: &ReferenceMotion,
+    cfg: &Arc<RobotConfig>,
+    model: &Arc<crate::model::RobotModel>,
+    probe: &crate::eval_support::EvalProbe,
+    episode: usize,
+    seed: u64,
+) -> Result<OpenLoopEpisode, MotionError> {
+    open_loop_episode_with(reference, cfg, model, probe, episode, seed, &mut |_, _| {})
+}
+
+/// [`open_loop_episode`], calling `each` after every control cycle with the robot and the
+/// clip time of the cycle's target (`None` in the ramps and the hold).
+pub fn open_loop_episode_with(
+    reference: &ReferenceMotion,
+    cfg: &Arc<RobotConfig>,
+    model: &Arc<crate::model::RobotModel>,
+    probe: &crate::eval_support::EvalProbe,
+    episode: usize,
+    seed: u64,
+    each: &mut dyn FnMut(&SimRobot, Option<f64>),
+) -> Result<OpenLoopEpisode, MotionError> {
+    use marta_config::JOINT_COUNT;
+    use marta_runtime::boundary::{JointTargets, Robot};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    let sim_err = |e: crate::SimError| MotionError::Model(e.to_string());
+    let [bx, by, _] = reference.meta.retarget.ball_m;
+    let sc = SimConfig {
+        seed,
+        ball_at_m: Some([bx, by]),
+        ..SimConfig::default()
+    };
+    let mut robot = SimRobot::with_model(cfg.clone(), model.clone(), sc).map_err(sim_err)?;
+    let neutral = cfg.neutral_pose();
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
+    let spread = Normal::new(0.0, INITIAL_JOINT_SPREAD_RAD).expect("a positive spread");
+    let q0: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
+        (neutral[j] + spread.sample(&mut rng)).clamp(cfg.joints[j].min_rad, cfg.joints[j].max_rad)
+    });
+    let root = model.standing_root(&q0) * nalgebra::Isometry3::translation(0.0, 0.0, 0.0005);
+    robot.reset_to(seed, &root, &q0);
+    robot.enable(true).map_err(sim_err)?;
+    let profile = reference.gain_profile(cfg);
+    let configured = marta_runtime::gains::configured_p_gains(cfg);
+    let set_gains = |robot: &mut SimRobot, p: &[u8; JOINT_COUNT]| {
+        for (j, &g) in p.iter().enumerate() {
+            if g != 0 {
+                robot.servo_mut(j).set_p_gain(g);
+            }
+        }
+    };
+    let period_ns = (OPEN_LOOP_PERIOD_S * 1e9).round() as u64;
+    let d = reference.duration_s();
+    let first = reference.sample(0.0).q;
+    let last = reference.frames()[reference.frames().len() - 1].q;
+    let n_ramp = (OPEN_LOOP_RAMP_S / OPEN_LOOP_PERIOD_S).round() as u64;
+    let n_clip = (d / OPEN_LOOP_PERIOD_S).ceil() as u64;
+    let n_hold = (OPEN_LOOP_HOLD_S / OPEN_LOOP_PERIOD_S).round() as u64;
+    let total = 2 * n_ramp + n_clip + n_hold;
+    let start = probe.snapshot(&robot);
+    let ball0 = start.ball.unwrap_or_default();
+    let (mut hit, mut sq, mut nq, mut max_tilt) = (false, 0.0, 0usize, 0.0_f64);
+    let mut phase_now: Option<usize> = None;
+    let mut tilted_at = None;
+    for k in 0..=total {
+        let target: [f64; JOINT_COUNT] = if k <= n_ramp {
+            let s = min_jerk(k as f64 / n_ramp as f64);
+            std::array::from_fn(|j| q0[j] + (first[j] - q0[j]) * s)
+        } else if k <= n_ramp + n_clip {
+            let t = ((k - n_ramp) as f64 * OPEN_LOOP_PERIOD_S).min(d);
+            // Gains of the phase in force at t.
+            let idx = profile.phases.iter().rposition(|p| t >= p.from_s).unwrap_or(0);
+            if phase_now != Some(idx) {
+                set_gains(&mut robot, &profile.phases[idx].p_gain);
+                phase_now = Some(idx);
+            }
+            reference.sample(t.min(d - 1e-9)).q
+        } else {
+            if phase_now.is_some() {
+                set_gains(&mut robot, &configured);
+                phase_now = None;
+            }
+            let s = min_jerk((k - n_ramp - n_clip) as f64 / n_ramp as f64);
+            std::array::from_fn(|j| last[j] + (neutral[j] - last[j]) * s)
+        };
+        robot.write(&JointTargets::from_pose(&target)).map_err(sim_err)?;
+        robot.sleep_until_ns((k + 1) * period_ns).map_err(sim_err)?;
+        let in_clip = k > n_ramp && k <= n_ramp + n_clip;
+        each(
+            &robot,
+            in_clip.then(|| ((k - n_ramp) as f64 * OPEN_LOOP_PERIOD_S).min(d)),
+        );
+        let s = probe.snapshot(&robot);
+        max_tilt = max_tilt.max(s.tilt_rad.to_degrees());
+        if tilted_at.is_none() && !(s.tilt_rad.to_degrees() < crate::eval_support::UPRIGHT_MAX_TILT_DEG) {
+            tilted_at = Some(s.t_s);
+        }
+        if let Some(b) = s.ball {
+            let dd = ((b[0] - ball0[0]).powi(2) + (b[1] - ball0[1]).powi(2) + (b[2] - ball0[2]).powi(2)).sqrt();
+            hit |= dd > crate::env::HIT_DISPLACEMENT_M;
+        }
+        if k > n_ramp && k <= n_ramp + n_clip {
+            let t = ((k + 1 - n_ramp) as f64 * OPEN_LOOP_PERIOD_S).min(d - 1e-9);
+            let r = reference.sample(t);
+            sq += s.q.iter().zip(&r.q).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+            nq += JOINT_COUNT;
+        }
+    }
+    let end = probe.snapshot(&robot);
+    let b = end.ball.unwrap_or(ball0);
+    Ok(OpenLoopEpisode {
+        episode,
+        seed,
+        upright: crate::eval_support::is_upright(&end),
+        hit,
+        ball_travel_m: (b[0] - ball0[0]).hypot(b[1] - ball0[1]),
+        pose_rmse_deg: if nq > 0 { (sq / nq as f64).sqrt().to_degrees() } else { 0.0 },
+        tilt_deg: end.tilt_rad.to_degrees(),
+        min_fall_ratio: end.min_fall_ratio,
+        max_tilt_deg: max_tilt,
+        tilted_at_s: tilted_at,
+    })
+}
+
+/// Play `reference` open-loop ([`open_loop_episode`]) over `episodes` seeds (`seed + i`)
+/// on `threads` threads with the gain profile it carries (none: the configured gains);
+/// results in episode order, the same seed the same numbers.
+pub fn open_loop(
+    reference: &ReferenceMotion,
+    cfg: Arc<RobotConfig>,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+) -> Result<OpenLoopReport, MotionError> {
+    reference.check_robot(&cfg)?;
+    if episodes == 0 {
+        return Err(MotionError::format("replay", "--episodes must be at least 1"));
+    }
+    let model = Arc::new(crate::model::RobotModel::new(&cfg).map_err(|e| MotionError::Model(e.to_string()))?);
+    let probe = crate::eval_support::EvalProbe::new(&cfg, &model).map_err(|e| MotionError::Model(e.to_string()))?;
+    let threads = threads.clamp(1, episodes);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: std::sync::Mutex<Vec<Option<Result<OpenLoopEpisode, MotionError>>>> =
+        std::sync::Mutex::new((0..episodes).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if i >= episodes {
+                    break;
+                }
+                let r = open_loop_episode(reference, &cfg, &model, &probe, i, seed.wrapping_add(i as u64));
+                results.lock().expect("no thread panics holding the lock")[i] = Some(r);
+            });
+        }
+    });
+    let per_episode = results
+        .into_inner()
+        .expect("no thread panicked")
+        .into_iter()
+        .map(|r| r.expect("every episode ran"))
+        .collect::<Result<Vec<_>, _>>()?;
+    let n = per_episode.len() as f64;
+    let pct = |f: fn(&OpenLoopEpisode) -> bool| 100.0 * per_episode.iter().filter(|e| f(e)).count() as f64 / n;
+    let balance = reference.meta.retarget.balance.as_ref();
+    let com_margin_m = balance.map(|b| b.com_margin_per_frame_m.clone()).unwrap_or_default();
+    let min_com_margin_m = com_margin_m.iter().copied().reduce(f64::min).unwrap_or(f64::NAN);
+    Ok(OpenLoopReport {
+        clip: reference.meta.clip_id.clone(),
+        episodes,
+        seed,
+        upright_pct: pct(|e| e.upright),
+        hit_pct: pct(|e| e.hit),
+        ball_travel_m: per_episode.iter().map(|e| e.ball_travel_m).sum::<f64>() / n,
+        pose_rmse_deg: per_episode.iter().map(|e| e.pose_rmse_deg).sum::<f64>() / n,
+        com_margin_m,
+        min_com_margin_m,
+        time_scale: balance.map_or(1.0, |b| b.time_scale),
+        gain_profile: reference.gains().is_some(),
+        episode_s: 2.0 * OPEN_LOOP_RAMP_S + reference.duration_s() + OPEN_LOOP_HOLD_S,
+        per_episode,
+    })
+}

@@ -290,6 +290,7 @@ pub fn retarget(
         ball_m: [ankle0.x + opts.ball_ahead_m, ankle0.y, BALL_RADIUS_M],
         clamped_frames,
         clamp_excess_max_rad: excess,
+        balance: None,
     };
     let meta = ReferenceMeta {
         clip_id: clip.id.clone(),

@@ -1,0 +1,971 @@
+//! Retargeting as an optimisation (issue 10, item 3): a human kick made into a motion
+//! Marta can perform open-loop, with both Procedure-1 (angles) and Procedure-2 (positions)
+//! targets in the usual [`ReferenceMotion`] format.
+//!
+//! ```text
+//! 1 events    super::events: kicking foot (mirrored to the right if left-footed), the
+//!             support foot's contact, lift-off, kick instant, landing
+//! 2 scale     Marta's leg length / the human's; the line of play (+x) is the kicking
+//!             ankle's horizontal travel from lift-off to the kick
+//! 3 anchor    Marta's support (left) foot stays where it stands in the neutral stance,
+//!             flat, for the whole reference: the human's kicking foot is placed relative
+//!             to the human's support ankle, scaled, on Marta's support ankle. This is the
+//!             root translation: Marta's pelvis follows from the fixed foot and the
+//!             balance terms, not from the human's (hip-centred) root. The kicking foot's
+//!             offset is blended linearly from "lifts off where it stood" to "lands where
+//!             it stood", and bent by a strike offset (peak at the kick instant, zero at
+//!             lift-off and landing) that keeps the ball clear of both standing feet
+//! 4 phases    shift-in (SHIFT_S, both feet down, the CoM moves over the support pads),
+//!             swing (the human's lift-off..landing, single support), shift-out (back to
+//!             the stance CoM); a robot cannot shift its weight as a human does, by falling
+//! 5 solve     per frame, damped Gauss-Newton (Levenberg-Marquardt) over the 25 joints and
+//!             the floating base (pelvis position + rotation vector), Jacobians by central
+//!             differences of RobotModel's forward kinematics, warm-started from the
+//!             previous frame, joint limits held by projection (JOINT_MARGIN_RAD inside
+//!             Table 2), residuals (weights below):
+//!               support foot: 4 sole points on their stance positions (position + flat)
+//!               kicking foot: on its stance points (double support) or ankle + toe on the
+//!                             retargeted human's (swing), pads above the ground
+//!               CoM: ground projection inside the support pads' rectangle shrunk by the
+//!                    margin (hinge), pulled to the rectangle's centre in single support;
+//!                    on a min-jerk path from the stance CoM in the shifts
+//!               self-collision: every swing-leg capsule at least LEG_CLEARANCE_M from
+//!                    every support-leg capsule (capsules contain the URDF's boxes)
+//!               limb directions: torso, arms, the swing thigh, shin and foot as the human's
+//!               pelvis upright and yawed as the human's; smoothness to the previous frame;
+//!               a weak pull to the neutral pose (the null space: arms' roll, neck, toes)
+//! 6 speed     the largest joint speed over the servos' no-load speed times
+//!             SPEED_FRACTION: above 1, the swing is slowed by that factor (recorded as
+//!             time_scale; the solution is per source frame, so only the times change)
+//! 7 ball      where Marta's kicking toe is at the kick instant: the centre on the ground
+//!             (one radius up), along the foot's horizontal velocity, so that the toe is
+//!             BALL_PENETRATION_M inside the ball: the foot goes through it
+//! 8 gains     the support leg's MX servos at MAX_P_GAIN from the start of the weight
+//!             shift to the end of the shift back, the configured gains in the SETTLE_S of
+//!             still frames after it (both feet down, the CoM over the stance)
+//! ```
+//!
+//! One set of parameters (the constants below) for every clip; nothing is tuned per clip.
+
+use marta_config::config::RobotConfig;
+use marta_config::JOINT_COUNT;
+use marta_runtime::gains::{configured_p_gains, GainPhase, GainProfile, MAX_P_GAIN};
+use nalgebra::{DMatrix, DVector, Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+use super::events::{self, ClipEvents, KickFoot};
+use super::keypoints::{Keypoint, KeypointClip, KeypointFrame, MartaPoints};
+use super::reference::{Procedure, ReferenceFrame, ReferenceMeta, ReferenceMotion, RetargetInfo};
+use super::MotionError;
+use crate::model::{BodyGroup, RobotModel, Shape, PAD_HALF_SIDE_M};
+use crate::robot::BALL_RADIUS_M;
+
+/// Margin of the CoM's ground projection inside the support pads' rectangle, m.
+pub const COM_MARGIN_M: f64 = 0.012;
+/// Joint speeds are kept under this fraction of each servo's no-load speed (the
+/// torque-speed line leaves (1 - f) of the stall torque at that speed).
+pub const SPEED_FRACTION: f64 = 0.35;
+/// Duration of the weight shift onto the support foot, and of the shift back, s.
+pub const SHIFT_S: f64 = 1.2;
+/// Still frames at the end (both feet down, servos relaxed), s.
+pub const SETTLE_S: f64 = 0.4;
+/// Frame period of the inserted (shift) phases, s.
+pub const SHIFT_DT_S: f64 = 0.02;
+/// Smallest distance between a swing-leg capsule and a support-leg capsule, m.
+pub const LEG_CLEARANCE_M: f64 = 0.010;
+/// How far the kicking toe goes into the ball at the kick instant, m.
+pub const BALL_PENETRATION_M: f64 = 0.03;
+/// Smallest gap between the ball and either standing foot, m.
+pub const BALL_CLEARANCE_M: f64 = 0.015;
+/// Highest the kicking toe may be at the kick instant (the ball lies on the ground), m.
+pub const KICK_TOE_MAX_Z_M: f64 = 0.05;
+/// The swing foot's pads stay this high above the ground, m.
+pub const SWING_FLOOR_M: f64 = 0.006;
+/// Joint angles stay this far inside Table 2's limits, rad (1 degree).
+pub const JOINT_MARGIN_RAD: f64 = 0.0175;
+
+// Residual weights (per m, per unit vector, per rad).
+const W_FOOT: f64 = 1000.0;
+const W_COM_HINGE: f64 = 400.0;
+const W_COM_PULL: f64 = 40.0;
+const W_KICK: f64 = 40.0;
+const W_FLOOR: f64 = 300.0;
+const W_CLEAR: f64 = 300.0;
+const W_DIR: f64 = 0.6;
+const W_UPRIGHT: f64 = 1.5;
+const W_YAW: f64 = 0.5;
+const W_SMOOTH: f64 = 1.5;
+const W_TOE: f64 = 15.0;
+const W_LEVEL: f64 = 2.0;
+const W_ARM: f64 = 0.2;
+const W_POSTURE: f64 = 0.05;
+const W_TOES: f64 = 5.0;
+const LM_ITERATIONS: usize = 40;
+const NV: usize = JOINT_COUNT + 6;
+
+/// Options of [`retarget_balanced`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct BalanceOptions {
+    /// What the policy imitates (both are always made).
+    pub procedure: Procedure,
+    /// Which foot kicks.
+    pub kick_foot: KickFoot,
+}
+
+impl Default for BalanceOptions {
+    fn default() -> Self {
+        BalanceOptions {
+            procedure: Procedure::One,
+            kick_foot: KickFoot::Auto,
+        }
+    }
+}
+
+/// What the optimisation did and held, for the record (in the reference file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BalanceInfo {
+    /// The clip's events (after mirroring).
+    pub events: ClipEvents,
+    /// Source clip span used, s: lift-off to landing.
+    pub source_window_s: [f64; 2],
+    /// End of the shift-in, of the swing and of the shift back (the servos relax) in the
+    /// reference's time, s.
+    pub phase_ends_s: [f64; 3],
+    /// The swing is played this many times slower than the human (>= 1).
+    pub time_scale: f64,
+    /// The weight shifts are slowed by this factor (>= 1; 1 unless a shift of
+    /// [`SHIFT_S`] is too fast for a servo).
+    pub shift_time_scale: f64,
+    /// The joint-speed bound: this fraction of the no-load speed.
+    pub speed_fraction: f64,
+    /// Largest joint speed over its bound after time scaling (<= 1).
+    pub max_speed_ratio: f64,
+    /// The CoM margin asked for, m.
+    pub com_margin_m: f64,
+    /// Support area (pads' rectangle, support foot at its stance pose): x0, x1, y0, y1, m.
+    pub support_area_m: [f64; 4],
+    /// Per frame: the CoM's ground projection's distance inside the support area's edge
+    /// (single support: the support pads; double support: the box around both feet's
+    /// pads), m; negative = outside.
+    pub com_margin_per_frame_m: Vec<f64>,
+    /// Smallest swing-to-support leg capsule distance over the swing, m.
+    pub min_leg_clearance_m: f64,
+    /// Largest distance of a support-foot sole point from its stance position, m.
+    pub support_foot_max_slip_m: f64,
+    /// Largest tilt of the support foot from flat, deg.
+    pub support_foot_max_tilt_deg: f64,
+    /// Smallest distance from the kicking toe to the ball's surface over the swing
+    /// (negative: inside the ball), m.
+    pub kick_toe_ball_min_m: f64,
+}
+
+/// A capsule approximating one collision box of a leg link: a segment along the box's
+/// longest axis, with the radius of the box's cross-section's half diagonal, so that it
+/// contains the box.
+#[derive(Debug, Clone, Copy)]
+struct Capsule {
+    link: usize,
+    a: Point3<f64>,
+    b: Point3<f64>,
+    radius: f64,
+}
+
+fn capsules(model: &RobotModel, group: BodyGroup) -> Vec<Capsule> {
+    let mut out = Vec::new();
+    for (l, link) in model.links.iter().enumerate() {
+        if link.group != group {
+            continue;
+        }
+        for c in &link.colliders {
+            if let Shape::Cuboid(h) = c.shape {
+                let axis = if h.x >= h.y && h.x >= h.z {
+                    0
+                } else if h.y >= h.z {
+                    1
+                } else {
+                    2
+                };
+                let mut e = Vector3::zeros();
+                e[axis] = h[axis];
+                let others: Vec<f64> = (0..3).filter(|&i| i != axis).map(|i| h[i]).collect();
+                let radius = others[0].hypot(others[1]);
+                out.push(Capsule {
+                    link: l,
+                    a: c.origin * Point3::from(-e),
+                    b: c.origin * Point3::from(e),
+                    radius,
+                });
+            }
+        }
+    }
+    out
+}
+
+/// Distance between segments `p1 q1` and `p2 q2` (Ericson, Real-Time Collision Detection 5.1.9).
+pub fn segment_distance(p1: &Point3<f64>, q1: &Point3<f64>, p2: &Point3<f64>, q2: &Point3<f64>) -> f64 {
+    let d1 = q1 - p1;
+    let d2 = q2 - p2;
+    let r = p1 - p2;
+    let a = d1.dot(&d1);
+    let e = d2.dot(&d2);
+    let f = d2.dot(&r);
+    let (s, t);
+    if a <= 1e-12 && e <= 1e-12 {
+        return r.norm();
+    }
+    if a <= 1e-12 {
+        s = 0.0;
+        t = (f / e).clamp(0.0, 1.0);
+    } else {
+        let c = d1.dot(&r);
+        if e <= 1e-12 {
+            t = 0.0;
+            s = (-c / a).clamp(0.0, 1.0);
+        } else {
+            let b = d1.dot(&d2);
+            let denom = a * e - b * b;
+            let mut s0 = if denom > 1e-12 {
+                ((b * f - c * e) / denom).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let mut t0 = (b * s0 + f) / e;
+            if t0 < 0.0 {
+                t0 = 0.0;
+                s0 = (-c / a).clamp(0.0, 1.0);
+            } else if t0 > 1.0 {
+                t0 = 1.0;
+                s0 = ((b - c) / a).clamp(0.0, 1.0);
+            }
+            s = s0;
+            t = t0;
+        }
+    }
+    ((p1 + d1 * s) - (p2 + d2 * t)).norm()
+}
+
+/// Robot-side facts the solver needs, read from the configuration and the model.
+#[derive(Debug, Clone)]
+pub struct Rig {
+    model: RobotModel,
+    points: MartaPoints,
+    limits: [(f64, f64); JOINT_COUNT],
+    neutral: [f64; JOINT_COUNT],
+    /// Foot links `[left, right]` (children of the ankle roll joints).
+    feet: [usize; 2],
+    /// Sole points on each foot link (its pads' centres).
+    sole: [Vec<Point3<f64>>; 2],
+    toes: [usize; 2],
+    left_caps: Vec<Capsule>,
+    right_caps: Vec<Capsule>,
+    /// Stance: root, link poses, CoM.
+    stance_root: Isometry3<f64>,
+    stance: Vec<Isometry3<f64>>,
+    /// Support pads' rectangle per foot at the stance, world: x0, x1, y0, y1.
+    pad_rect: [[f64; 4]; 2],
+    no_load: [f64; JOINT_COUNT],
+    left_leg_joints: Vec<usize>,
+}
+
+impl Rig {
+    /// Read everything from the configuration and the model.
+    pub fn new(cfg: &RobotConfig, model: &RobotModel) -> Result<Self, MotionError> {
+        let m = |e: crate::SimError| MotionError::Model(e.to_string());
+        let feet = [
+            model.joint_child("LeftAnkleRoll").map_err(m)?,
+            model.joint_child("RightAnkleRoll").map_err(m)?,
+        ];
+        let toes = [
+            model.joint_child("LeftFingersPitch").map_err(m)?,
+            model.joint_child("RightFingersPitch").map_err(m)?,
+        ];
+        let neutral = cfg.neutral_pose();
+        let stance_root = model.standing_root(&neutral);
+        let stance = model.forward_kinematics(&stance_root, &neutral);
+        let sole: [Vec<Point3<f64>>; 2] =
+            std::array::from_fn(|s| model.pads[s].iter().filter(|p| p.link == feet[s]).map(|p| p.centre).collect());
+        if sole.iter().any(|v| v.len() < 3) {
+            return Err(MotionError::Model("a foot link carries fewer than 3 pads".into()));
+        }
+        let pad_rect = std::array::from_fn(|s| {
+            let mut r = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
+            for p in &model.pads[s] {
+                let w = stance[p.link] * p.centre;
+                r[0] = r[0].min(w.x - PAD_HALF_SIDE_M);
+                r[1] = r[1].max(w.x + PAD_HALF_SIDE_M);
+                r[2] = r[2].min(w.y - PAD_HALF_SIDE_M);
+                r[3] = r[3].max(w.y + PAD_HALF_SIDE_M);
+            }
+            r
+        });
+        let left_leg_joints = model
+            .joints
+            .iter()
+            .filter(|j| model.links[j.child].group == BodyGroup::LeftLeg)
+            .map(|j| j.order)
+            .collect();
+        Ok(Rig {
+            points: MartaPoints::new(model)?,
+            limits: std::array::from_fn(|i| {
+                (
+                    cfg.joints[i].min_rad + JOINT_MARGIN_RAD,
+                    cfg.joints[i].max_rad - JOINT_MARGIN_RAD,
+                )
+            }),
+            neutral,
+            feet,
+            sole,
+            toes,
+            left_caps: capsules(model, BodyGroup::LeftLeg),
+            right_caps: capsules(model, BodyGroup::RightLeg),
+            stance_root,
+            stance,
+            pad_rect,
+            no_load: std::array::from_fn(|i| cfg.joints[i].motor.no_load_speed_rad_s),
+            left_leg_joints,
+            model: model.clone(),
+        })
+    }
+
+    /// The support (left) foot's pads' rectangle at the stance, world: x0, x1, y0, y1, m.
+    pub fn support_area(&self) -> [f64; 4] {
+        self.pad_rect[0]
+    }
+
+    /// The box around both feet's pads at the stance: x0, x1, y0, y1, m.
+    pub fn double_support_area(&self) -> [f64; 4] {
+        let [a, b] = self.pad_rect;
+        [a[0].min(b[0]), a[1].max(b[1]), a[2].min(b[2]), a[3].max(b[3])]
+    }
+
+    /// Smallest distance between the left and the right leg's capsules, m.
+    pub fn leg_clearance(&self, poses: &[Isometry3<f64>]) -> f64 {
+        let mut d = f64::INFINITY;
+        for a in &self.right_caps {
+            let (pa, qa) = (poses[a.link] * a.a, poses[a.link] * a.b);
+            for b in &self.left_caps {
+                let (pb, qb) = (poses[b.link] * b.a, poses[b.link] * b.b);
+                d = d.min(segment_distance(&pa, &qa, &pb, &qb) - a.radius - b.radius);
+            }
+        }
+        d
+    }
+
+    /// Largest distance of a foot's sole points from their stance positions, m, and its
+    /// tilt from flat, rad.
+    pub fn foot_offset(&self, poses: &[Isometry3<f64>], side: usize) -> (f64, f64) {
+        let l = self.feet[side];
+        let slip = self.sole[side]
+            .iter()
+            .map(|p| (poses[l] * p - self.stance[l] * p).norm())
+            .fold(0.0, f64::max);
+        let up = poses[l].rotation * Vector3::z();
+        (slip, up.z.clamp(-1.0, 1.0).acos())
+    }
+
+    /// Distance of a point's ground projection inside a rectangle's edge (negative outside).
+    pub fn margin(rect: &[f64; 4], p: &Point3<f64>) -> f64 {
+        (p.x - rect[0]).min(rect[1] - p.x).min(p.y - rect[2]).min(rect[3] - p.y)
+    }
+
+    fn pose(&self, x: &[f64; NV]) -> (Isometry3<f64>, [f64; JOINT_COUNT]) {
+        let q: [f64; JOINT_COUNT] = std::array::from_fn(|j| x[j]);
+        let t = Translation3::new(x[JOINT_COUNT], x[JOINT_COUNT + 1], x[JOINT_COUNT + 2]);
+        let r = UnitQuaternion::from_scaled_axis(Vector3::new(
+            x[JOINT_COUNT + 3],
+            x[JOINT_COUNT + 4],
+            x[JOINT_COUNT + 5],
+        ));
+        (Isometry3::from_parts(t, r), q)
+    }
+
+    fn project(&self, x: &mut [f64; NV]) {
+        for j in 0..JOINT_COUNT {
+            x[j] = x[j].clamp(self.limits[j].0, self.limits[j].1);
+        }
+    }
+
+    fn state(root: &Isometry3<f64>, q: &[f64; JOINT_COUNT]) -> [f64; NV] {
+        let mut x = [0.0; NV];
+        x[..JOINT_COUNT].copy_from_slice(q);
+        x[JOINT_COUNT..JOINT_COUNT + 3].copy_from_slice(root.translation.vector.as_slice());
+        x[JOINT_COUNT + 3..].copy_from_slice(root.rotation.scaled_axis().as_slice());
+        x
+    }
+}
+
+/// What one frame asks for.
+#[derive(Debug, Clone)]
+struct Targets {
+    /// Both feet on their stance points (else the kicking foot follows `kick`).
+    double: bool,
+    /// Kicking ankle and toe targets, world (single support).
+    kick: Option<(Point3<f64>, Point3<f64>)>,
+    /// CoM ground-projection target and its weight; the hinge rectangle.
+    com: Vector2<f64>,
+    com_weight: f64,
+    rect: [f64; 4],
+    /// Limb directions `(from, to, human direction, weight)`.
+    dirs: Vec<(Keypoint, Keypoint, Vector3<f64>, f64)>,
+    /// Pelvis yaw target, rad.
+    yaw: f64,
+    clearance: bool,
+    prev: [f64; NV],
+}
+
+const TORSO_DIRS: [(Keypoint, Keypoint); 1] = [(Keypoint::Pelvis, Keypoint::Neck)];
+const ARM_DIRS: [(Keypoint, Keypoint); 4] = [
+    (Keypoint::LeftShoulder, Keypoint::LeftElbow),
+    (Keypoint::LeftElbow, Keypoint::LeftWrist),
+    (Keypoint::RightShoulder, Keypoint::RightElbow),
+    (Keypoint::RightElbow, Keypoint::RightWrist),
+];
+const SWING_DIRS: [(Keypoint, Keypoint); 3] = [
+    (Keypoint::RightHip, Keypoint::RightKnee),
+    (Keypoint::RightKnee, Keypoint::RightAnkle),
+    (Keypoint::RightAnkle, Keypoint::RightToe),
+];
+
+impl Rig {
+    fn residuals(&self, t: &Targets, x: &[f64; NV], out: &mut Vec<f64>) {
+        out.clear();
+        let (root, q) = self.pose(x);
+        let poses = self.model.forward_kinematics(&root, &q);
+        let kp = self.points.points(&poses);
+        // Feet.
+        for side in 0..2 {
+            if side == 1 && !t.double {
+                continue;
+            }
+            let l = self.feet[side];
+            for p in &self.sole[side] {
+                let d = poses[l] * p - self.stance[l] * p;
+                out.extend(d.iter().map(|v| W_FOOT * v));
+            }
+        }
+        if let Some((ankle, toe)) = t.kick {
+            for (k, target, w) in [(Keypoint::RightAnkle, ankle, W_KICK), (Keypoint::RightToe, toe, W_TOE)] {
+                let d = kp[k.index()] - target;
+                out.extend(d.iter().map(|v| w * v));
+            }
+            // The swing foot's lateral axis level (the ankle roll is free otherwise).
+            out.push(W_LEVEL * (poses[self.feet[1]].rotation * Vector3::y()).z);
+            for p in &self.model.pads[1] {
+                let z = (poses[p.link] * p.centre).z;
+                out.push(W_FLOOR * (SWING_FLOOR_M - z).max(0.0));
+            }
+        }
+        // CoM.
+        let com = self.model.com(&poses);
+        let r = &t.rect;
+        let m = COM_MARGIN_M;
+        out.push(W_COM_HINGE * ((r[0] + m) - com.x).max(0.0));
+        out.push(W_COM_HINGE * (com.x - (r[1] - m)).max(0.0));
+        out.push(W_COM_HINGE * ((r[2] + m) - com.y).max(0.0));
+        out.push(W_COM_HINGE * (com.y - (r[3] - m)).max(0.0));
+        out.push(t.com_weight * (com.x - t.com.x));
+        out.push(t.com_weight * (com.y - t.com.y));
+        // Self-collision.
+        if t.clearance {
+            let d = self.leg_clearance(&poses);
+            out.push(W_CLEAR * (LEG_CLEARANCE_M - d).max(0.0));
+        }
+        // Directions.
+        for (a, b, h, w) in &t.dirs {
+            let v = (kp[b.index()] - kp[a.index()]).normalize();
+            out.extend((v - h).iter().map(|e| w * e));
+        }
+        // Pelvis upright and yawed.
+        let up = root.rotation * Vector3::z();
+        out.push(W_UPRIGHT * up.x);
+        out.push(W_UPRIGHT * up.y);
+        let fwd = root.rotation * Vector3::x();
+        let yaw = fwd.y.atan2(fwd.x);
+        let dy = (yaw - t.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        out.push(W_YAW * dy);
+        // Smoothness, posture, toes flat.
+        for j in 0..NV {
+            out.push(W_SMOOTH * (x[j] - t.prev[j]));
+        }
+        for j in 0..JOINT_COUNT {
+            out.push(W_POSTURE * (x[j] - self.neutral[j]));
+        }
+        for &toe in &self.toes {
+            let j = self.model.links[toe].parent_joint.map(|i| self.model.joints[i].order);
+            if let Some(j) = j {
+                out.push(W_TOES * (x[j] - self.neutral[j]));
+            }
+        }
+    }
+
+    /// Damped Gauss-Newton from `x0`.
+    fn solve(&self, t: &Targets, x0: &[f64; NV]) -> [f64; NV] {
+        let mut x = *x0;
+        self.project(&mut x);
+        let mut r = Vec::new();
+        self.residuals(t, &x, &mut r);
+        let mut cost: f64 = r.iter().map(|v| v * v).sum();
+        let mut lambda = 1e-3;
+        let h = 1e-6;
+        let (mut rp, mut rm) = (Vec::new(), Vec::new());
+        for _ in 0..LM_ITERATIONS {
+            let m = r.len();
+            let mut jac = DMatrix::<f64>::zeros(m, NV);
+            for k in 0..NV {
+                let mut xp = x;
+                let mut xm = x;
+                xp[k] += h;
+                xm[k] -= h;
+                self.residuals(t, &xp, &mut rp);
+                self.residuals(t, &xm, &mut rm);
+                for i in 0..m {
+                    jac[(i, k)] = (rp[i] - rm[i]) / (2.0 * h);
+                }
+            }
+            let rv = DVector::from_column_slice(&r);
+            let g = jac.transpose() * &rv;
+            let hess = jac.transpose() * &jac;
+            let mut improved = false;
+            for _ in 0..12 {
+                let mut a = hess.clone();
+                for k in 0..NV {
+                    a[(k, k)] += lambda * (1.0 + hess[(k, k)]);
+                }
+                let Some(chol) = a.cholesky() else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let step = chol.solve(&(-&g));
+                let mut xn = x;
+                for k in 0..NV {
+                    xn[k] += step[k];
+                }
+                self.project(&mut xn);
+                let mut rn = Vec::new();
+                self.residuals(t, &xn, &mut rn);
+                let cn: f64 = rn.iter().map(|v| v * v).sum();
+                if cn < cost {
+                    let gain = cost - cn;
+                    x = xn;
+                    r = rn;
+                    cost = cn;
+                    lambda = (lambda * 0.3).max(1e-9);
+                    improved = gain > 1e-12 * (1.0 + cost);
+                    break;
+                }
+                lambda *= 8.0;
+            }
+            if !improved {
+                break;
+            }
+        }
+        x
+    }
+}
+
+fn min_jerk(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+}
+
+fn unit(v: Vector3<f64>) -> Vector3<f64> {
+    v.try_normalize(1e-9).unwrap_or_else(Vector3::z)
+}
+
+/// A balanced reference and the servo gain profile it is to be played with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Balanced {
+    /// The reference, carrying `gains` (its file's `"gains"`).
+    pub reference: ReferenceMotion,
+    /// Its gain profile ([`kick_gains`]).
+    pub gains: GainProfile,
+}
+
+/// Retarget a clip to Marta by optimisation (module doc).
+pub fn retarget_balanced(
+    clip: &KeypointClip,
+    cfg: &RobotConfig,
+    model: &RobotModel,
+    opts: &BalanceOptions,
+) -> Result<Balanced, MotionError> {
+    let rig = Rig::new(cfg, model)?;
+    let mut c = clip.clone();
+    let ev = events::detect(&mut c, opts.kick_foot)?;
+    let fail = |m: String| MotionError::Retarget {
+        clip: clip.id.clone(),
+        message: m,
+    };
+    let (lift, kick, land) = (ev.lift_frame, ev.kick_frame, ev.land_frame);
+
+    // Scale and line of play.
+    let stance_kp = rig.points.points(&rig.stance);
+    let robot_leg = stance_kp[Keypoint::Pelvis.index()].z
+        - 0.5 * (stance_kp[Keypoint::LeftAnkle.index()].z + stance_kp[Keypoint::RightAnkle.index()].z);
+    let scale = robot_leg / ev.leg_length_m;
+    let travel = c.point(kick, Keypoint::RightAnkle) - c.point(lift, Keypoint::RightAnkle);
+    let (dir, line) = if travel.xy().norm() > 0.02 * ev.leg_length_m {
+        (travel, "kicking_foot")
+    } else {
+        let r = super::ik::pelvis_rotation(&c.frames[kick])
+            .ok_or_else(|| fail(format!("frame {kick}: degenerate hips")))?;
+        (r * Vector3::x(), "facing")
+    };
+    let yaw = dir.y.atan2(dir.x);
+    let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -yaw);
+
+    // Human points relative to the support ankle, turned and scaled, on Marta's support ankle.
+    let sup0 = stance_kp[Keypoint::LeftAnkle.index()];
+    let place = |f: usize| -> KeypointFrame {
+        let a = c.point(f, Keypoint::LeftAnkle);
+        c.frames[f].map(|p| sup0 + turn * (p - a) * scale)
+    };
+    let kick_stance = (
+        stance_kp[Keypoint::RightAnkle.index()],
+        stance_kp[Keypoint::RightToe.index()],
+    );
+    let placed_lift = place(lift);
+    let placed_land = place(land);
+    let off_lift = [
+        kick_stance.0 - placed_lift[Keypoint::RightAnkle.index()],
+        kick_stance.1 - placed_lift[Keypoint::RightToe.index()],
+    ];
+    let off_land = [
+        kick_stance.0 - placed_land[Keypoint::RightAnkle.index()],
+        kick_stance.1 - placed_land[Keypoint::RightToe.index()],
+    ];
+    let (t_lift, t_kick, t_land) = (c.times_s[lift], c.times_s[kick], c.times_s[land]);
+    // Offsets of the ankle (0) and the toe (1).
+    let blend = |f: usize, i: usize| -> Vector3<f64> {
+        let s = if t_land > t_lift {
+            (c.times_s[f] - t_lift) / (t_land - t_lift)
+        } else {
+            0.0
+        };
+        off_lift[i] * (1.0 - s) + off_land[i] * s
+    };
+    // Strike offset: the ball clear of both standing feet.
+    let raw_toe = place(kick)[Keypoint::RightToe.index()] + blend(kick, 1);
+    let strike = strike_offset(&rig, &raw_toe);
+    let bump = |f: usize| -> f64 {
+        let t = c.times_s[f];
+        if t <= t_kick {
+            if t_kick > t_lift {
+                min_jerk((t - t_lift) / (t_kick - t_lift))
+            } else {
+                1.0
+            }
+        } else if t_land > t_kick {
+            1.0 - min_jerk((t - t_kick) / (t_land - t_kick))
+        } else {
+            1.0
+        }
+    };
+    let human_dirs = |kp: &KeypointFrame, pairs: &[(Keypoint, Keypoint)], w: f64| {
+        pairs
+            .iter()
+            .map(|&(a, b)| (a, b, unit(kp[b.index()] - kp[a.index()]), w))
+            .collect::<Vec<_>>()
+    };
+    let human_yaw = |f: usize| -> f64 {
+        super::ik::pelvis_rotation(&c.frames[f])
+            .map(|r| {
+                let v = turn * (r * Vector3::x());
+                v.y.atan2(v.x)
+            })
+            .unwrap_or(0.0)
+    };
+
+    let stance_com = rig.model.com(&rig.stance);
+    let sup = rig.support_area();
+    let sup_centre = Vector2::new(0.5 * (sup[0] + sup[1]), 0.5 * (sup[2] + sup[3]));
+    let both = rig.double_support_area();
+    let mut x = Rig::state(&rig.stance_root, &rig.neutral);
+    let mut out: Vec<(f64, [f64; NV], KeypointFrame, bool)> = Vec::new();
+
+    // Shift-in.
+    let n_shift = (SHIFT_S / SHIFT_DT_S).round() as usize;
+    let lift_yaw = human_yaw(lift);
+    for k in 0..=n_shift {
+        let s = min_jerk(k as f64 / n_shift as f64);
+        let com = stance_com.coords.xy() * (1.0 - s) + sup_centre * s;
+        let t = Targets {
+            double: true,
+            kick: None,
+            com,
+            com_weight: W_COM_PULL * 4.0,
+            rect: both,
+            dirs: human_dirs(&placed_lift, &TORSO_DIRS, W_DIR * s),
+            yaw: lift_yaw * s,
+            clearance: false,
+            prev: x,
+        };
+        x = rig.solve(&t, &x);
+        let (root, q) = rig.pose(&x);
+        let pts = rig.points.points(&rig.model.forward_kinematics(&root, &q));
+        out.push((k as f64 * SHIFT_DT_S, x, pts, true));
+    }
+    // Swing.
+    for f in lift..=land {
+        let placed = place(f);
+        let ankle = placed[Keypoint::RightAnkle.index()] + blend(f, 0) + strike * bump(f);
+        let toe = placed[Keypoint::RightToe.index()] + blend(f, 1) + strike * bump(f);
+        let mut dirs = human_dirs(&placed, &TORSO_DIRS, W_DIR);
+        dirs.extend(human_dirs(&placed, &ARM_DIRS, W_ARM));
+        dirs.extend(human_dirs(&placed, &SWING_DIRS, W_DIR));
+        let t = Targets {
+            double: false,
+            kick: Some((ankle, toe)),
+            com: sup_centre,
+            com_weight: W_COM_PULL,
+            rect: sup,
+            dirs,
+            yaw: human_yaw(f),
+            clearance: true,
+            prev: x,
+        };
+        x = rig.solve(&t, &x);
+        let mut pts = placed;
+        pts[Keypoint::RightAnkle.index()] = ankle;
+        pts[Keypoint::RightToe.index()] = toe;
+        out.push((c.times_s[f], x, pts, false));
+    }
+    // Shift-out: the kicking foot back down, then the CoM back to the stance.
+    let land_yaw = human_yaw(land);
+    let t_sw_end = t_land;
+    for k in 1..=n_shift + 1 {
+        let s = min_jerk((k - 1) as f64 / n_shift as f64);
+        let com = sup_centre * (1.0 - s) + stance_com.coords.xy() * s;
+        let t = Targets {
+            double: true,
+            kick: None,
+            com,
+            com_weight: W_COM_PULL * 4.0,
+            rect: both,
+            dirs: human_dirs(&placed_land, &TORSO_DIRS, W_DIR * (1.0 - s)),
+            yaw: land_yaw * (1.0 - s),
+            clearance: false,
+            prev: x,
+        };
+        x = rig.solve(&t, &x);
+        let (root, q) = rig.pose(&x);
+        let pts = rig.points.points(&rig.model.forward_kinematics(&root, &q));
+        out.push((t_sw_end + k as f64 * SHIFT_DT_S, x, pts, true));
+    }
+    // Settle: both feet down, the stance CoM, the servos relaxed (see kick_gains).
+    let t_settle = out.last().map_or(0.0, |o| o.0);
+    let n_settle = (SETTLE_S / SHIFT_DT_S).round() as usize;
+    for k in 1..=n_settle {
+        out.push((t_settle + k as f64 * SHIFT_DT_S, x, out[out.len() - 1].2, true));
+    }
+
+    // Times: every frame's interval from the previous one, per segment (0 shift-in,
+    // 1 swing, 2 shift-out and settle); the swing's are the human's (its first, from
+    // the end of the shift-in, one human frame). Then each segment is slowed by the
+    // factor its fastest joint exceeds SPEED_FRACTION of its no-load speed by (>= 1).
+    let h0 = c.times_s[(lift + 1).min(c.len() - 1)] - t_lift;
+    let mut dts: Vec<(f64, usize)> = Vec::with_capacity(out.len());
+    for i in 0..out.len() {
+        let seg = if i <= n_shift {
+            0
+        } else if i <= n_shift + 1 + (land - lift) {
+            1
+        } else {
+            2
+        };
+        let dt = if i == 0 {
+            0.0
+        } else if i == n_shift + 1 {
+            h0.max(1e-3)
+        } else {
+            out[i].0 - out[i - 1].0
+        };
+        dts.push((dt, seg));
+    }
+    let ratio = |a: &[f64; NV], b: &[f64; NV], dt: f64| -> f64 {
+        (0..JOINT_COUNT)
+            .map(|j| (b[j] - a[j]).abs() / dt / (SPEED_FRACTION * rig.no_load[j]))
+            .fold(0.0, f64::max)
+    };
+    let mut seg_scale = [1.0_f64; 3];
+    for i in 1..out.len() {
+        let (dt, seg) = dts[i];
+        seg_scale[seg] = seg_scale[seg].max(ratio(&out[i - 1].1, &out[i].1, dt));
+    }
+    if !seg_scale.iter().all(|v| v.is_finite()) {
+        return Err(fail("non-finite joint speed".into()));
+    }
+    let time_scale = seg_scale[1];
+    let mut t_acc = 0.0;
+    for i in 0..out.len() {
+        t_acc += dts[i].0 * seg_scale[dts[i].1];
+        out[i].0 = t_acc;
+    }
+    let t_in_end = out[n_shift].0;
+    let swing_last = n_shift + 1 + (land - lift);
+    let swing_range = (n_shift + 1)..(swing_last + 1);
+    let max_speed_ratio = out
+        .windows(2)
+        .map(|w| ratio(&w[0].1, &w[1].1, w[1].0 - w[0].0))
+        .fold(0.0, f64::max);
+
+    // Frames, checks.
+    let mut frames = Vec::with_capacity(out.len());
+    let mut com_margin = Vec::with_capacity(out.len());
+    let (mut min_clear, mut slip, mut tilt) = (f64::INFINITY, 0.0_f64, 0.0_f64);
+    let mut clamped_frames = vec![0; JOINT_COUNT];
+    let kick_index = n_shift + 1 + (kick - lift);
+    let mut ball = None;
+    for (i, (t_s, xs, pts, double)) in out.iter().enumerate() {
+        let (root, q) = rig.pose(xs);
+        let poses = rig.model.forward_kinematics(&root, &q);
+        let com = rig.model.com(&poses);
+        com_margin.push(Rig::margin(if *double { &both } else { &sup }, &com));
+        let (sl, ti) = rig.foot_offset(&poses, 0);
+        slip = slip.max(sl);
+        tilt = tilt.max(ti);
+        if !double {
+            min_clear = min_clear.min(rig.leg_clearance(&poses));
+        }
+        for j in 0..JOINT_COUNT {
+            if q[j] <= rig.limits[j].0 + 1e-9 || q[j] >= rig.limits[j].1 - 1e-9 {
+                clamped_frames[j] += 1;
+            }
+        }
+        let robot_points = rig.points.points(&poses);
+        if i == kick_index {
+            let toe = robot_points[Keypoint::RightToe.index()];
+            let prev = frames
+                .last()
+                .map_or(toe, |f: &ReferenceFrame| f.robot_points[Keypoint::RightToe.index()]);
+            ball = Some(ball_at(&toe, &(toe - prev)));
+        }
+        frames.push(ReferenceFrame {
+            t_s: *t_s,
+            root,
+            q,
+            points: *pts,
+            robot_points,
+            com,
+        });
+    }
+    let ball = ball.ok_or_else(|| fail("no kick frame".into()))?;
+    let ball_p = Point3::from(ball);
+    let toe_ball = frames[n_shift + 1..swing_range.end]
+        .iter()
+        .map(|f| (f.robot_points[Keypoint::RightToe.index()] - ball_p).norm() - BALL_RADIUS_M)
+        .fold(f64::INFINITY, f64::min);
+    let kick_time = frames[kick_index].t_s;
+    let relax_s = frames[frames.len() - 1 - n_settle].t_s;
+    let info = RetargetInfo {
+        kicking_foot_in_clip: ev.kicking_foot_in_clip.name().into(),
+        mirrored: ev.mirrored,
+        yaw_rad: -yaw,
+        line_of_play: line.into(),
+        scale,
+        human_leg_length_m: ev.leg_length_m,
+        robot_leg_length_m: robot_leg,
+        scaled_pelvis_travel_m: 0.0,
+        pelvis_travel_m: frames[frames.len() - 1].root.translation.x - frames[0].root.translation.x,
+        travel_mode: "anchored".into(),
+        pelvis_height_m: frames[0].root.translation.z,
+        strike_time_s: kick_time,
+        ball_m: ball,
+        clamped_frames,
+        clamp_excess_max_rad: vec![0.0; JOINT_COUNT],
+        balance: Some(BalanceInfo {
+            source_window_s: [t_lift, t_land],
+            phase_ends_s: [t_in_end, frames[swing_last].t_s, relax_s],
+            time_scale,
+            shift_time_scale: seg_scale[0].max(seg_scale[2]),
+            speed_fraction: SPEED_FRACTION,
+            max_speed_ratio,
+            com_margin_m: COM_MARGIN_M,
+            support_area_m: sup,
+            com_margin_per_frame_m: com_margin,
+            min_leg_clearance_m: min_clear,
+            support_foot_max_slip_m: slip,
+            support_foot_max_tilt_deg: tilt.to_degrees(),
+            kick_toe_ball_min_m: toe_ball,
+            events: ev,
+        }),
+    };
+    let meta = ReferenceMeta {
+        clip_id: clip.id.clone(),
+        source: clip.source.clone(),
+        procedure: opts.procedure,
+        joint_names: cfg.joint_names().map(str::to_string).collect(),
+        measured: c.measured,
+        robot_config_fnv1a64: format!("{:016x}", cfg.fingerprint()),
+        retarget: info,
+    };
+    let gains = kick_gains(cfg, &rig, relax_s);
+    Ok(Balanced {
+        reference: ReferenceMotion::new(meta, frames)?.with_gains(gains.clone())?,
+        gains,
+    })
+}
+
+/// The ball where the kicking toe meets it: centre one radius up, along the foot's
+/// horizontal motion `v`, with the toe [`BALL_PENETRATION_M`] inside.
+fn ball_at(toe: &Point3<f64>, v: &Vector3<f64>) -> [f64; 3] {
+    let dir = Vector3::new(v.x, v.y, 0.0).try_normalize(1e-9).unwrap_or_else(Vector3::x);
+    let r = BALL_RADIUS_M;
+    let inside = r - BALL_PENETRATION_M;
+    let dz = r - toe.z;
+    let d = (inside * inside - dz * dz).max(0.0).sqrt();
+    [toe.x + dir.x * d, toe.y + dir.y * d, r]
+}
+
+/// Offset of the kicking toe at the kick instant that keeps the ball (placed by
+/// [`ball_at`], moving +x) at least [`BALL_CLEARANCE_M`] from both standing feet's
+/// capsules: first forward, then outward (-y), in 5 mm steps up to 0.3 m.
+fn strike_offset(rig: &Rig, toe: &Point3<f64>) -> Vector3<f64> {
+    let clear = |o: &Vector3<f64>| -> bool {
+        let t = toe + o;
+        let b = Point3::from(ball_at(&t, &Vector3::x()));
+        rig.left_caps.iter().chain(&rig.right_caps).all(|c| {
+            let (a, e) = (rig.stance[c.link] * c.a, rig.stance[c.link] * c.b);
+            segment_distance(&a, &e, &b, &b) - c.radius - BALL_RADIUS_M >= BALL_CLEARANCE_M
+        })
+    };
+    // The toe low enough to meet a ball lying on the ground, above the floor.
+    let z = toe.z.clamp(SWING_FLOOR_M + 0.01, KICK_TOE_MAX_Z_M);
+    let lift = Vector3::new(0.0, 0.0, z - toe.z);
+    for i in 0..60 {
+        for k in 0..=i {
+            // Prefer forward (k) over outward (i - k).
+            let o = lift + Vector3::new(0.005 * k as f64, -0.005 * (i - k) as f64, 0.0);
+            if clear(&o) {
+                return o;
+            }
+        }
+    }
+    lift
+}
+
+/// The gain profile of a balanced kick: the support (left) leg's MX servos at
+/// [`MAX_P_GAIN`] from the start of the weight shift to the end of the shift back,
+/// configured gains from `relax_s` on (both feet down, the CoM back over the stance).
+pub fn kick_gains(cfg: &RobotConfig, rig: &Rig, relax_s: f64) -> GainProfile {
+    let base = configured_p_gains(cfg);
+    let mut stiff = base;
+    for &j in &rig.left_leg_joints {
+        if stiff[j] != 0 {
+            stiff[j] = MAX_P_GAIN;
+        }
+    }
+    GainProfile {
+        phases: vec![
+            GainPhase {
+                name: "support_leg_stiff".into(),
+                from_s: 0.0,
+                p_gain: stiff,
+            },
+            GainPhase {
+                name: "both_feet_down".into(),
+                from_s: relax_s,
+                p_gain: base,
+            },
+        ],
+    }
+}

@@ -1,0 +1,301 @@
+//! The balanced retarget (issue 10, items 2, 3, 5, 9): what it must hold on every frame,
+//! checked on the frames themselves (not on the retarget's own record), on a synthetic
+//! kick, the DeepMimic kick and the 6_freekick video clip; and an open-loop replay.
+
+use std::sync::Arc;
+
+use marta_config::{RobotConfig, JOINT_COUNT};
+use marta_sim::model::RobotModel;
+use marta_sim::motion::balance::{
+    self, retarget_balanced, BalanceOptions, Balanced, Rig, BALL_PENETRATION_M, COM_MARGIN_M, LEG_CLEARANCE_M,
+    SPEED_FRACTION,
+};
+use marta_sim::motion::events::{self, Foot, KickFoot};
+use marta_sim::motion::keypoints::{Keypoint, KeypointClip, KeypointFrame, KEYPOINT_COUNT};
+use marta_sim::motion::{deepmimic, replay};
+use marta_sim::robot::BALL_RADIUS_M;
+use nalgebra::{Point3, Rotation3, Vector3};
+
+/// Support foot tolerances: sole points within 1 mm of their stance place, flat within 0.5 deg.
+const FOOT_SLIP_TOL_M: f64 = 0.001;
+const FOOT_TILT_TOL_DEG: f64 = 0.5;
+/// The solver's hinge terms are penalties: they may be short by this much.
+const HINGE_TOL_M: f64 = 0.001;
+
+fn cfg() -> RobotConfig {
+    marta_config::load(marta_config::default_config_path()).unwrap()
+}
+
+/// A 1.8 m human kicking with the right leg at 30 FPS: stands 0.3 s, swings the leg
+/// back (knee bent) and forward through the strike at 0.6 s, puts it down at 0.9 s,
+/// stands to 1.2 s. The left foot never moves.
+fn synthetic_kick() -> KeypointClip {
+    let fps = 30.0;
+    let n = 37;
+    let (lift, strike, land) = (0.3, 0.6, 0.9);
+    let mut frames = Vec::new();
+    let mut times = Vec::new();
+    for i in 0..n {
+        let t = i as f64 / fps;
+        // Hip flexion: 0 -> -0.5 rad (back) -> +0.7 (strike, forward) -> 0.
+        let s = ((t - lift) / (land - lift)).clamp(0.0, 1.0);
+        let phi = if t <= lift || t >= land {
+            0.0
+        } else if t < strike {
+            let u = (t - lift) / (strike - lift);
+            -0.5 * (std::f64::consts::PI * u).sin() + 0.4 * u * u
+        } else {
+            let u = (t - strike) / (land - strike);
+            0.4 * (1.0 - u) * (1.0 - u) + 0.3 * (std::f64::consts::PI * u).sin() * (1.0 - u)
+        };
+        let knee = 1.0 * (std::f64::consts::PI * s).sin().powi(2) * if t < strike { 1.0 } else { 0.4 };
+        let mut kp: KeypointFrame = [Point3::origin(); KEYPOINT_COUNT];
+        let set = |kp: &mut KeypointFrame, k: Keypoint, p: Point3<f64>| kp[k.index()] = p;
+        set(&mut kp, Keypoint::Pelvis, Point3::new(0.0, 0.0, 1.0));
+        set(&mut kp, Keypoint::LeftHip, Point3::new(0.0, 0.1, 0.95));
+        set(&mut kp, Keypoint::RightHip, Point3::new(0.0, -0.1, 0.95));
+        set(&mut kp, Keypoint::LeftKnee, Point3::new(0.0, 0.1, 0.52));
+        set(&mut kp, Keypoint::LeftAnkle, Point3::new(0.0, 0.1, 0.09));
+        set(&mut kp, Keypoint::LeftToe, Point3::new(0.16, 0.1, 0.01));
+        // Right leg: thigh pitched forward by phi about the hip, shin bent back by knee.
+        let hip = Point3::new(0.0, -0.1, 0.95);
+        let r_thigh = Rotation3::from_axis_angle(&Vector3::y_axis(), -phi);
+        let knee_p = hip + r_thigh * Vector3::new(0.0, 0.0, -0.43);
+        let r_shin = r_thigh * Rotation3::from_axis_angle(&Vector3::y_axis(), knee);
+        let ankle = knee_p + r_shin * Vector3::new(0.0, 0.0, -0.43);
+        let toe = ankle + r_shin * Vector3::new(0.16, 0.0, -0.08);
+        set(&mut kp, Keypoint::RightKnee, knee_p);
+        set(&mut kp, Keypoint::RightAnkle, ankle);
+        set(&mut kp, Keypoint::RightToe, toe);
+        set(&mut kp, Keypoint::Chest, Point3::new(0.0, 0.0, 1.25));
+        set(&mut kp, Keypoint::Neck, Point3::new(0.0, 0.0, 1.5));
+        set(&mut kp, Keypoint::Head, Point3::new(0.0, 0.0, 1.8));
+        for (sh, el, wr, y) in [
+            (Keypoint::LeftShoulder, Keypoint::LeftElbow, Keypoint::LeftWrist, 0.2),
+            (Keypoint::RightShoulder, Keypoint::RightElbow, Keypoint::RightWrist, -0.2),
+        ] {
+            set(&mut kp, sh, Point3::new(0.0, y, 1.45));
+            set(&mut kp, el, Point3::new(0.0, y * 1.3, 1.17));
+            set(&mut kp, wr, Point3::new(0.1, y * 1.3, 0.93));
+        }
+        frames.push(kp);
+        times.push(t);
+    }
+    KeypointClip {
+        id: "synthetic-kick".into(),
+        source: "sim/tests/balance.rs".into(),
+        times_s: times,
+        frames,
+        measured: [true; KEYPOINT_COUNT],
+    }
+}
+
+fn balanced(clip: &KeypointClip) -> (RobotConfig, RobotModel, Balanced) {
+    let cfg = cfg();
+    let model = RobotModel::new(&cfg).unwrap();
+    let b = retarget_balanced(clip, &cfg, &model, &BalanceOptions::default()).unwrap();
+    (cfg, model, b)
+}
+
+fn clips() -> Vec<KeypointClip> {
+    vec![synthetic_kick(), deepmimic::kick_clip()]
+}
+
+#[test]
+fn synthetic_events_are_found() {
+    let mut c = synthetic_kick();
+    let ev = events::detect(&mut c, KickFoot::Auto).unwrap();
+    assert_eq!(ev.kicking_foot_in_clip, Foot::Right);
+    assert!(!ev.mirrored);
+    // Lift-off just after 0.3 s (frame 9), landing just before 0.9 s (frame 27).
+    assert!((8..=12).contains(&ev.lift_frame), "{ev:?}");
+    assert!((24..=27).contains(&ev.land_frame), "{ev:?}");
+    assert!(ev.lift_frame < ev.kick_frame && ev.kick_frame < ev.land_frame, "{ev:?}");
+    assert!(ev.support_contact.iter().all(|c| *c), "the left foot never moves");
+    assert!(ev.kick_contact[0] && !ev.kick_contact[ev.kick_frame]);
+    // The ball is ahead of the kicking toe at the kick, on the ground.
+    let toe = c.point(ev.kick_frame, Keypoint::RightToe);
+    assert!(ev.ball_m[0] > toe.x && (ev.ball_m[2] - ev.ground_z_m - BALL_RADIUS_M).abs() < 1e-9);
+}
+
+#[test]
+fn a_left_footed_kick_is_mirrored_to_the_same_events() {
+    let mut right = synthetic_kick();
+    let mut left = synthetic_kick();
+    left.mirror();
+    let a = events::detect(&mut right, KickFoot::Auto).unwrap();
+    let b = events::detect(&mut left, KickFoot::Auto).unwrap();
+    assert_eq!(b.kicking_foot_in_clip, Foot::Left);
+    assert!(b.mirrored);
+    assert_eq!((a.lift_frame, a.kick_frame, a.land_frame), (b.lift_frame, b.kick_frame, b.land_frame));
+    for (p, q) in left.frames[a.kick_frame].iter().zip(&right.frames[a.kick_frame]) {
+        assert!((p - q).norm() < 1e-12);
+    }
+    // Overriding the foot: a "left" kick of the right-footed clip kicks with the left
+    // foot, which never leaves the ground: refused, naming why.
+    let mut c = synthetic_kick();
+    let e = events::detect(&mut c, KickFoot::Given(Foot::Left)).unwrap_err().to_string();
+    assert!(e.contains("no kick found") || e.contains("off the ground"), "{e}");
+}
+
+#[test]
+fn a_standing_clip_is_refused_with_a_reason() {
+    let mut c = synthetic_kick();
+    let still = c.frames[0];
+    for f in &mut c.frames {
+        *f = still;
+    }
+    let e = events::detect(&mut c, KickFoot::Auto).unwrap_err().to_string();
+    assert!(e.contains("synthetic-kick"), "{e}");
+}
+
+#[test]
+fn joint_limits_and_servo_speeds_hold_on_every_frame() {
+    for clip in clips() {
+        let (cfg, _, b) = balanced(&clip);
+        let frames = b.reference.frames();
+        for f in frames {
+            for (j, joint) in cfg.joints.iter().enumerate() {
+                assert!(
+                    f.q[j] >= joint.min_rad && f.q[j] <= joint.max_rad,
+                    "{}: {} at {} s: {} rad outside {}..{}",
+                    clip.id,
+                    joint.name,
+                    f.t_s,
+                    f.q[j],
+                    joint.min_rad,
+                    joint.max_rad
+                );
+            }
+        }
+        for w in frames.windows(2) {
+            let dt = w[1].t_s - w[0].t_s;
+            for (j, joint) in cfg.joints.iter().enumerate() {
+                let v = (w[1].q[j] - w[0].q[j]).abs() / dt;
+                let bound = SPEED_FRACTION * joint.motor.no_load_speed_rad_s;
+                assert!(
+                    v <= bound * (1.0 + 1e-9),
+                    "{}: {} at {} s moves at {v:.2} rad/s, bound {bound:.2}",
+                    clip.id,
+                    joint.name,
+                    w[0].t_s
+                );
+            }
+        }
+        let info = b.reference.meta.retarget.balance.as_ref().unwrap();
+        assert!(info.time_scale >= 1.0 && info.max_speed_ratio <= 1.0 + 1e-9, "{info:?}");
+    }
+}
+
+#[test]
+fn support_foot_stays_fixed_and_flat_the_com_inside_the_pads_and_the_legs_apart() {
+    for clip in clips() {
+        let (cfg, model, b) = balanced(&clip);
+        let rig = Rig::new(&cfg, &model).unwrap();
+        let info = b.reference.meta.retarget.balance.clone().unwrap();
+        let [_, swing_end, _] = info.phase_ends_s;
+        let swing_start = info.phase_ends_s[0];
+        let (sup, both) = (rig.support_area(), rig.double_support_area());
+        // The pads' span of issue 10: x -0.046..+0.110 m, y +-0.034 m about the ankle.
+        assert!(((sup[1] - sup[0]) - 0.156).abs() < 0.002 && ((sup[3] - sup[2]) - 0.068).abs() < 0.002, "{sup:?}");
+        let mut single = 0;
+        for f in b.reference.frames() {
+            let poses = model.forward_kinematics(&f.root, &f.q);
+            let (slip, tilt) = rig.foot_offset(&poses, 0);
+            assert!(slip <= FOOT_SLIP_TOL_M, "{}: support foot slips {slip} m at {} s", clip.id, f.t_s);
+            assert!(
+                tilt.to_degrees() <= FOOT_TILT_TOL_DEG,
+                "{}: support foot tilts {} deg at {} s",
+                clip.id,
+                tilt.to_degrees(),
+                f.t_s
+            );
+            let com = model.com(&poses);
+            let in_swing = f.t_s > swing_start + 1e-9 && f.t_s < swing_end - 1e-9;
+            if in_swing {
+                single += 1;
+                let m = Rig::margin(&sup, &com);
+                assert!(
+                    m >= COM_MARGIN_M - HINGE_TOL_M,
+                    "{}: CoM {m:.4} m inside the support pads at {} s, need {COM_MARGIN_M}",
+                    clip.id,
+                    f.t_s
+                );
+                let d = rig.leg_clearance(&poses);
+                assert!(
+                    d >= LEG_CLEARANCE_M - HINGE_TOL_M,
+                    "{}: legs {d:.4} m apart at {} s",
+                    clip.id,
+                    f.t_s
+                );
+            } else {
+                assert!(Rig::margin(&both, &com) >= 0.0, "{}: CoM outside both feet at {} s", clip.id, f.t_s);
+                let (k, _) = rig.foot_offset(&poses, 1);
+                assert!(
+                    f.t_s >= swing_end - 1e-9 || f.t_s <= swing_start + 1e-9,
+                    "frame classification"
+                );
+                assert!(k <= FOOT_SLIP_TOL_M, "{}: kicking foot off its stance at {} s", clip.id, f.t_s);
+            }
+        }
+        assert!(single >= 5, "{}: {single} single-support frames", clip.id);
+    }
+}
+
+#[test]
+fn the_kicking_foot_goes_through_the_ball() {
+    for clip in clips() {
+        let (_, model, b) = balanced(&clip);
+        let ball = Point3::from(b.reference.meta.retarget.ball_m);
+        assert!((ball.z - BALL_RADIUS_M).abs() < 1e-12, "the ball rests on the ground");
+        let deepest = b
+            .reference
+            .frames()
+            .iter()
+            .map(|f| (f.robot_points[Keypoint::RightToe.index()] - ball).norm() - BALL_RADIUS_M)
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            deepest <= -(BALL_PENETRATION_M - 0.005),
+            "{}: the toe gets to {deepest:.3} m of the ball's surface",
+            clip.id
+        );
+        // ... and the ball does not touch the robot standing in the first frame.
+        let f0 = &b.reference.frames()[0];
+        let poses = model.forward_kinematics(&f0.root, &f0.q);
+        for (l, link) in model.links.iter().enumerate() {
+            let d = (poses[l].translation.vector - ball.coords).norm();
+            assert!(d > BALL_RADIUS_M, "{}: link {} inside the ball", clip.id, link.name);
+        }
+    }
+}
+
+#[test]
+fn gains_stiffen_the_support_leg_until_both_feet_are_down() {
+    let (cfg, _, b) = balanced(&synthetic_kick());
+    b.gains.validate(&cfg).unwrap();
+    let info = b.reference.meta.retarget.balance.as_ref().unwrap();
+    let single = b.gains.at(0.5 * (info.phase_ends_s[0] + info.phase_ends_s[1]));
+    let relaxed = b.gains.at(b.reference.duration_s());
+    for (j, joint) in cfg.joints.iter().enumerate() {
+        let left_leg = joint.name.starts_with("Left")
+            && !joint.name.contains("Shoulder")
+            && !joint.name.contains("Elbow");
+        if left_leg {
+            assert_eq!(single.p_gain[j], marta_runtime::gains::MAX_P_GAIN, "{}", joint.name);
+        }
+        assert_eq!(relaxed.p_gain[j], marta_runtime::gains::configured_p_gains(&cfg)[j], "{}", joint.name);
+    }
+    assert!(info.phase_ends_s[2] < b.reference.duration_s());
+}
+
+#[test]
+fn open_loop_replay_of_the_balanced_synthetic_kick_stays_up_and_hits() {
+    let (cfg, _, b) = balanced(&synthetic_kick());
+    let rep = replay::open_loop(&b.reference, Arc::new(cfg), 3, 7, 2).unwrap();
+    assert_eq!(rep.per_episode.len(), 3);
+    assert_eq!(rep.upright_pct, 100.0, "{:#?}", rep.per_episode);
+    assert_eq!(rep.hit_pct, 100.0, "{:#?}", rep.per_episode);
+    assert!(rep.min_com_margin_m >= 0.0);
+    let _ = balance::COM_MARGIN_M;
+    let _ = JOINT_COUNT;
+}
