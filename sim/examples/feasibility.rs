@@ -113,6 +113,17 @@ pub fn debug_episode(r: &ReferenceMotion, cfg: &Arc<marta_config::RobotConfig>) 
     let probe = marta_sim::eval_support::EvalProbe::new(cfg, &model)?;
     let mut k = 0;
     replay::open_loop_episode_with(r, cfg, &model, &probe, 0, 0, &mut |robot, clip_t| {
+        if k % 25 == 0 {
+            if let Some(t) = clip_t {
+                let rq = r.sample(t.min(r.duration_s() - 1e-9)).q;
+                let errs: Vec<String> = (0..rq.len())
+                    .map(|j| (j, robot.joint_state(j).angle - rq[j]))
+                    .filter(|(_, e)| e.abs() > 0.01)
+                    .map(|(j, e)| format!("{}:{:.1}", cfg.joints[j].name, e.to_degrees()))
+                    .collect();
+                eprintln!("   joint errors (deg): {}", errs.join(" "));
+            }
+        }
         if k % 5 == 0 {
             let c = robot.com();
             let s = probe.snapshot(robot);

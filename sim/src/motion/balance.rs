@@ -66,13 +66,13 @@ pub const COM_MARGIN_M: f64 = 0.012;
 /// torque-speed line leaves (1 - f) of the stall torque at that speed).
 pub const SPEED_FRACTION: f64 = 0.35;
 /// Duration of the weight shift onto the support foot, and of the shift back, s.
-pub const SHIFT_S: f64 = 1.2;
+pub const SHIFT_S: f64 = 2.0;
 /// Still frames at the end (both feet down, servos relaxed), s.
 pub const SETTLE_S: f64 = 0.4;
 /// Frame period of the inserted (shift) phases, s.
 pub const SHIFT_DT_S: f64 = 0.02;
 /// Smallest distance between a swing-leg capsule and a support-leg capsule, m.
-pub const LEG_CLEARANCE_M: f64 = 0.010;
+pub const LEG_CLEARANCE_M: f64 = 0.02;
 /// How far the kicking toe goes into the ball at the kick instant, m.
 pub const BALL_PENETRATION_M: f64 = 0.03;
 /// Smallest gap between the ball and either standing foot, m.
@@ -80,7 +80,7 @@ pub const BALL_CLEARANCE_M: f64 = 0.015;
 /// Highest the kicking toe may be at the kick instant (the ball lies on the ground), m.
 pub const KICK_TOE_MAX_Z_M: f64 = 0.05;
 /// The swing foot's pads stay this high above the ground, m.
-pub const SWING_FLOOR_M: f64 = 0.006;
+pub const SWING_FLOOR_M: f64 = 0.02;
 /// Joint angles stay this far inside Table 2's limits, rad (1 degree).
 pub const JOINT_MARGIN_RAD: f64 = 0.0175;
 
@@ -265,6 +265,7 @@ pub struct Rig {
     pad_rect: [[f64; 4]; 2],
     no_load: [f64; JOINT_COUNT],
     left_leg_joints: Vec<usize>,
+    right_leg_joints: Vec<usize>,
 }
 
 impl Rig {
@@ -298,12 +299,15 @@ impl Rig {
             }
             r
         });
-        let left_leg_joints = model
-            .joints
-            .iter()
-            .filter(|j| model.links[j.child].group == BodyGroup::LeftLeg)
-            .map(|j| j.order)
-            .collect();
+        let leg = |g: BodyGroup| {
+            model
+                .joints
+                .iter()
+                .filter(|j| model.links[j.child].group == g)
+                .map(|j| j.order)
+                .collect()
+        };
+        let (left_leg_joints, right_leg_joints) = (leg(BodyGroup::LeftLeg), leg(BodyGroup::RightLeg));
         Ok(Rig {
             points: MartaPoints::new(model)?,
             limits: std::array::from_fn(|i| {
@@ -323,6 +327,7 @@ impl Rig {
             pad_rect,
             no_load: std::array::from_fn(|i| cfg.joints[i].motor.no_load_speed_rad_s),
             left_leg_joints,
+            right_leg_joints,
             model: model.clone(),
         })
     }
@@ -563,6 +568,12 @@ impl Rig {
     }
 }
 
+/// The torso upright (the weight shifts: a robot leaning while it shifts its weight
+/// tips over the support foot's edge, measured).
+fn upright_torso(w: f64) -> Vec<(Keypoint, Keypoint, Vector3<f64>, f64)> {
+    vec![(Keypoint::Pelvis, Keypoint::Neck, Vector3::z(), w)]
+}
+
 fn min_jerk(s: f64) -> f64 {
     let s = s.clamp(0.0, 1.0);
     s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
@@ -684,7 +695,6 @@ pub fn retarget_balanced(
 
     // Shift-in.
     let n_shift = (SHIFT_S / SHIFT_DT_S).round() as usize;
-    let lift_yaw = human_yaw(lift);
     for k in 0..=n_shift {
         let s = min_jerk(k as f64 / n_shift as f64);
         let com = stance_com.coords.xy() * (1.0 - s) + sup_centre * s;
@@ -694,8 +704,8 @@ pub fn retarget_balanced(
             com,
             com_weight: W_COM_PULL * 4.0,
             rect: both,
-            dirs: human_dirs(&placed_lift, &TORSO_DIRS, W_DIR * s),
-            yaw: lift_yaw * s,
+            dirs: upright_torso(W_DIR),
+            yaw: 0.0,
             clearance: false,
             prev: x,
         };
@@ -730,7 +740,6 @@ pub fn retarget_balanced(
         out.push((c.times_s[f], x, pts, false));
     }
     // Shift-out: the kicking foot back down, then the CoM back to the stance.
-    let land_yaw = human_yaw(land);
     let t_sw_end = t_land;
     for k in 1..=n_shift + 1 {
         let s = min_jerk((k - 1) as f64 / n_shift as f64);
@@ -741,8 +750,8 @@ pub fn retarget_balanced(
             com,
             com_weight: W_COM_PULL * 4.0,
             rect: both,
-            dirs: human_dirs(&placed_land, &TORSO_DIRS, W_DIR * (1.0 - s)),
-            yaw: land_yaw * (1.0 - s),
+            dirs: upright_torso(W_DIR),
+            yaw: 0.0,
             clearance: false,
             prev: x,
         };
@@ -949,7 +958,7 @@ fn strike_offset(rig: &Rig, toe: &Point3<f64>) -> Vector3<f64> {
 pub fn kick_gains(cfg: &RobotConfig, rig: &Rig, relax_s: f64) -> GainProfile {
     let base = configured_p_gains(cfg);
     let mut stiff = base;
-    for &j in &rig.left_leg_joints {
+    for j in 0..JOINT_COUNT {
         if stiff[j] != 0 {
             stiff[j] = MAX_P_GAIN;
         }

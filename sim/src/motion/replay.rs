@@ -292,7 +292,8 @@ pub fn open_loop_episode_with(
                 set_gains(&mut robot, &profile.phases[idx].p_gain);
                 phase_now = Some(idx);
             }
-            reference.sample(t.min(d - 1e-9)).q
+            let smp = reference.sample(t.min(d - 1e-9));
+            gravity_feed_forward(model, cfg, &smp.root, &smp.q, &profile.phases[idx].p_gain)
         } else {
             if phase_now.is_some() {
                 set_gains(&mut robot, &configured);
@@ -398,4 +399,95 @@ pub fn open_loop(
         episode_s: 2.0 * OPEN_LOOP_RAMP_S + reference.duration_s() + OPEN_LOOP_HOLD_S,
         per_episode,
     })
+}
+
+/// Static stiffness of a position-mode MX servo at P gain `p`, N m/rad: at rest the servo
+/// model gives `tau = stall * (P / 8) * error_ticks / 1023` ([`crate::servo`]).
+pub fn servo_stiffness_nm_per_rad(joint: &marta_config::config::JointConfig, p: u8) -> f64 {
+    joint.motor.stall_torque_nm * (f64::from(p) / 8.0) / (1023.0 * joint.servo.rad_per_tick())
+}
+
+/// Feed-forward for position servos (open loop): the goal that makes a P-controlled servo
+/// hold `q` against gravity, `q + tau / K` per MX joint, with `tau` the static joint
+/// torque of the pose (gravity on every link, the weight on the feet shared by where the
+/// CoM is between them; a foot whose lowest pad is over 1 cm up carries nothing) and `K`
+/// [`servo_stiffness_nm_per_rad`] at the gains `p_gain` (0: compliance servo, no offset).
+pub fn gravity_feed_forward(
+    model: &crate::model::RobotModel,
+    cfg: &RobotConfig,
+    root: &nalgebra::Isometry3<f64>,
+    q: &[f64; marta_config::JOINT_COUNT],
+    p_gain: &[u8; marta_config::JOINT_COUNT],
+) -> [f64; marta_config::JOINT_COUNT] {
+    use nalgebra::{Point3, Vector3};
+    let poses = model.forward_kinematics(root, q);
+    let g = Vector3::new(0.0, 0.0, -crate::robot::GRAVITY);
+    let n = model.links.len();
+    // Subtree (child side) membership of each joint.
+    let mut parent_link = vec![usize::MAX; n];
+    for j in &model.joints {
+        parent_link[j.child] = j.parent;
+    }
+    let in_subtree = |root_link: usize, l: usize| -> bool {
+        let mut k = l;
+        loop {
+            if k == root_link {
+                return true;
+            }
+            if parent_link[k] == usize::MAX {
+                return false;
+            }
+            k = parent_link[k];
+        }
+    };
+    let feet = [model.pads[0][0].link, model.pads[1][0].link];
+    let foot_z = |s: usize| {
+        model.pads[s]
+            .iter()
+            .map(|p| (poses[p.link] * p.centre).z)
+            .fold(f64::INFINITY, f64::min)
+    };
+    let com = model.com(&poses);
+    let (c0, c1) = (poses[feet[0]].translation.vector, poses[feet[1]].translation.vector);
+    let d = (c1 - c0).xy();
+    let w_right = if foot_z(1) > 0.01 {
+        0.0
+    } else if foot_z(0) > 0.01 {
+        1.0
+    } else {
+        ((com.coords.xy() - c0.xy()).dot(&d) / d.norm_squared().max(1e-9)).clamp(0.0, 1.0)
+    };
+    let mut out = *q;
+    for spec in &model.joints {
+        let j = spec.order;
+        let p = p_gain[j];
+        if p == 0 {
+            continue;
+        }
+        let pivot = poses[spec.child].translation.vector;
+        let axis = poses[spec.child].rotation * spec.axis.into_inner();
+        let (mut m_child, mut m_total) = (Vector3::zeros(), Vector3::zeros());
+        for (l, link) in model.links.iter().enumerate() {
+            let m = (poses[l] * link.com - Point3::from(pivot)).cross(&(g * link.mass));
+            m_total += m;
+            if in_subtree(spec.child, l) {
+                m_child += m;
+            }
+        }
+        // Torque the motor applies to the child side: it balances the child side's gravity
+        // and the ground's push on the feet below it (the ground carries the total weight,
+        // each foot its share; its moment about the pivot is -share * total).
+        let mut tau = -m_child;
+        for (s, share) in [(0, 1.0 - w_right), (1, w_right)] {
+            if in_subtree(spec.child, feet[s]) {
+                tau += m_total * share;
+            }
+        }
+        let k = servo_stiffness_nm_per_rad(&cfg.joints[j], p);
+        let off = tau.dot(&axis) / k;
+        if off.is_finite() {
+            out[j] = (q[j] + off).clamp(cfg.joints[j].min_rad, cfg.joints[j].max_rad);
+        }
+    }
+    out
 }
