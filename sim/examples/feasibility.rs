@@ -19,7 +19,7 @@ fn load(arg: &str) -> Result<KeypointClip, String> {
 }
 
 fn load_file(p: &Path) -> Result<KeypointClip, String> {
-    Err(format!("{}: no landmark loader in this build yet", p.display()))
+    marta_sim::motion::landmarks::load_clip(p).map_err(|e| e.to_string())
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

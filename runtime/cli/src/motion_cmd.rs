@@ -41,6 +41,8 @@ pub enum MotionCommand {
     /// GIF of one open-loop replay in the simulator (side and top view) next to the
     /// clip's human skeleton.
     Animate(crate::motion_anim::AnimateArgs),
+    /// From a video of a human kick to a reference: pose (BlazePose), landmark file, retarget.
+    FromVideo(crate::from_video_cmd::FromVideoArgs),
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -169,6 +171,7 @@ pub fn run(cmd: MotionCommand) -> anyhow::Result<()> {
         MotionCommand::Plot(a) => plot(&a),
         MotionCommand::Replay(a) => replay(a),
         MotionCommand::Animate(a) => crate::motion_anim::animate(&a),
+        MotionCommand::FromVideo(a) => crate::from_video_cmd::run(a),
     }
 }
 
