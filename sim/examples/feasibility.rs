@@ -33,7 +33,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let episodes: usize = take("--episodes").and_then(|s| s.parse().ok()).unwrap_or(50);
     let seed: u64 = take("--seed").and_then(|s| s.parse().ok()).unwrap_or(0);
     let out_dir = take("--out-dir").map(PathBuf::from);
-    let ik = args.iter().position(|a| a == "--ik-deepmimic").map(|i| args.remove(i)).is_some();
+    let ik = args
+        .iter()
+        .position(|a| a == "--ik-deepmimic")
+        .map(|i| args.remove(i))
+        .is_some();
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let cfg = Arc::new(marta_config::config::load(root.join("firmware-config/marta.toml"))?);
     let model = RobotModel::new(&cfg)?;
@@ -108,7 +112,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 }
 
 /// `FEAS_DEBUG=1`: one episode's CoM and tilt every 0.1 s beside the reference's CoM.
-pub fn debug_episode(r: &ReferenceMotion, cfg: &Arc<marta_config::RobotConfig>) -> Result<(), Box<dyn std::error::Error>> {
+pub fn debug_episode(
+    r: &ReferenceMotion,
+    cfg: &Arc<marta_config::RobotConfig>,
+) -> Result<(), Box<dyn std::error::Error>> {
     let model = Arc::new(RobotModel::new(cfg)?);
     let probe = marta_sim::eval_support::EvalProbe::new(cfg, &model)?;
     let mut k = 0;

@@ -179,7 +179,10 @@ mod tests {
             ..s
         };
         assert!(!is_upright(&leaning));
-        assert!(!is_upright(&Snapshot { tilt_rad: f64::NAN, ..s }));
+        assert!(!is_upright(&Snapshot {
+            tilt_rad: f64::NAN,
+            ..s
+        }));
         assert!(!is_upright(&Snapshot {
             min_fall_ratio: f64::NAN,
             ..s

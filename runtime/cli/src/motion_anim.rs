@@ -289,25 +289,17 @@ pub fn animate(a: &AnimateArgs) -> anyhow::Result<()> {
     let mut shots = Vec::new();
     let every = a.every.max(1);
     let mut k = 0usize;
-    let ep = replay::open_loop_episode_with(
-        &r,
-        &cfg,
-        &model,
-        &probe,
-        0,
-        a.seed,
-        &mut |robot, clip_t| {
-            if k % every == 0 {
-                shots.push(Shot {
-                    t_s: robot.time_s(),
-                    clip_t,
-                    poses: robot.link_poses(),
-                    ball: robot.ball_pose().map(|b| b.translation.vector.into()),
-                });
-            }
-            k += 1;
-        },
-    )?;
+    let ep = replay::open_loop_episode_with(&r, &cfg, &model, &probe, 0, a.seed, &mut |robot, clip_t| {
+        if k % every == 0 {
+            shots.push(Shot {
+                t_s: robot.time_s(),
+                clip_t,
+                poses: robot.link_poses(),
+                ball: robot.ball_pose().map(|b| b.translation.vector.into()),
+            });
+        }
+        k += 1;
+    })?;
 
     let (pw, ph) = (a.panel, a.panel);
     let (w, h) = (3 * pw, ph + 40);
@@ -490,7 +482,11 @@ mod tests {
         let mut x = 12345u32;
         for i in 0..200_000u32 {
             x = x.wrapping_mul(1_103_515_245).wrapping_add(12345);
-            px.push(if i % 7 == 0 { (x >> 24) as u8 % 12 } else { (i / 500 % 5) as u8 });
+            px.push(if i % 7 == 0 {
+                (x >> 24) as u8 % 12
+            } else {
+                (i / 500 % 5) as u8
+            });
         }
         assert_eq!(unlzw(&lzw(&px)), px);
         assert_eq!(unlzw(&lzw(&[3])), vec![3]);

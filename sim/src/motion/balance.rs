@@ -40,9 +40,11 @@
 //! 7 ball      where Marta's kicking toe is at the kick instant: the centre on the ground
 //!             (one radius up), along the foot's horizontal velocity, so that the toe is
 //!             BALL_PENETRATION_M inside the ball: the foot goes through it
-//! 8 gains     the support leg's MX servos at MAX_P_GAIN from the start of the weight
-//!             shift to the end of the shift back, the configured gains in the SETTLE_S of
-//!             still frames after it (both feet down, the CoM over the stance)
+//! 8 gains     every MX servo at MAX_P_GAIN (the support leg's above all) from the start
+//!             of the weight shift to the end of the shift back, the configured gains in
+//!             the SETTLE_S of still frames after it (both feet down, the CoM over the
+//!             stance); the replay adds a gravity feed-forward to the servo goals
+//!             (super::replay::gravity_feed_forward)
 //! ```
 //!
 //! One set of parameters (the constants below) for every clip; nothing is tuned per clip.
@@ -81,6 +83,11 @@ pub const BALL_CLEARANCE_M: f64 = 0.015;
 pub const KICK_TOE_MAX_Z_M: f64 = 0.05;
 /// The swing foot's pads stay this high above the ground, m.
 pub const SWING_FLOOR_M: f64 = 0.02;
+/// The torso follows the human's lean up to this tilt, rad (10 degrees): a human leans
+/// far back through a kick on a large foot; Marta's support area is 6.8 cm wide.
+pub const TORSO_MAX_TILT_RAD: f64 = 0.1745;
+/// The pelvis follows the human's yaw up to this, rad (15 degrees).
+pub const PELVIS_MAX_YAW_RAD: f64 = 0.2618;
 /// Joint angles stay this far inside Table 2's limits, rad (1 degree).
 pub const JOINT_MARGIN_RAD: f64 = 0.0175;
 
@@ -90,7 +97,7 @@ const W_COM_HINGE: f64 = 400.0;
 const W_COM_PULL: f64 = 40.0;
 const W_KICK: f64 = 40.0;
 const W_FLOOR: f64 = 300.0;
-const W_CLEAR: f64 = 300.0;
+const W_CLEAR: f64 = 20000.0;
 const W_DIR: f64 = 0.6;
 const W_UPRIGHT: f64 = 1.5;
 const W_YAW: f64 = 0.5;
@@ -100,7 +107,7 @@ const W_LEVEL: f64 = 2.0;
 const W_ARM: f64 = 0.2;
 const W_POSTURE: f64 = 0.05;
 const W_TOES: f64 = 5.0;
-const LM_ITERATIONS: usize = 40;
+const LM_ITERATIONS: usize = 100;
 const NV: usize = JOINT_COUNT + 6;
 
 /// Options of [`retarget_balanced`].
@@ -253,8 +260,8 @@ pub struct Rig {
     neutral: [f64; JOINT_COUNT],
     /// Foot links `[left, right]` (children of the ankle roll joints).
     feet: [usize; 2],
-    /// Sole points on each foot link (its pads' centres).
-    sole: [Vec<Point3<f64>>; 2],
+    /// Sole points of each foot (its pads' centres, on the foot and toe links).
+    sole: [Vec<(usize, Point3<f64>)>; 2],
     toes: [usize; 2],
     left_caps: Vec<Capsule>,
     right_caps: Vec<Capsule>,
@@ -264,8 +271,6 @@ pub struct Rig {
     /// Support pads' rectangle per foot at the stance, world: x0, x1, y0, y1.
     pad_rect: [[f64; 4]; 2],
     no_load: [f64; JOINT_COUNT],
-    left_leg_joints: Vec<usize>,
-    right_leg_joints: Vec<usize>,
 }
 
 impl Rig {
@@ -283,9 +288,12 @@ impl Rig {
         let neutral = cfg.neutral_pose();
         let stance_root = model.standing_root(&neutral);
         let stance = model.forward_kinematics(&stance_root, &neutral);
-        let sole: [Vec<Point3<f64>>; 2] =
-            std::array::from_fn(|s| model.pads[s].iter().filter(|p| p.link == feet[s]).map(|p| p.centre).collect());
-        if sole.iter().any(|v| v.len() < 3) {
+        let sole: [Vec<(usize, Point3<f64>)>; 2] =
+            std::array::from_fn(|s| model.pads[s].iter().map(|p| (p.link, p.centre)).collect());
+        if sole
+            .iter()
+            .any(|v| v.iter().filter(|(l, _)| *l == feet[0] || *l == feet[1]).count() < 3)
+        {
             return Err(MotionError::Model("a foot link carries fewer than 3 pads".into()));
         }
         let pad_rect = std::array::from_fn(|s| {
@@ -299,15 +307,6 @@ impl Rig {
             }
             r
         });
-        let leg = |g: BodyGroup| {
-            model
-                .joints
-                .iter()
-                .filter(|j| model.links[j.child].group == g)
-                .map(|j| j.order)
-                .collect()
-        };
-        let (left_leg_joints, right_leg_joints) = (leg(BodyGroup::LeftLeg), leg(BodyGroup::RightLeg));
         Ok(Rig {
             points: MartaPoints::new(model)?,
             limits: std::array::from_fn(|i| {
@@ -326,8 +325,6 @@ impl Rig {
             stance,
             pad_rect,
             no_load: std::array::from_fn(|i| cfg.joints[i].motor.no_load_speed_rad_s),
-            left_leg_joints,
-            right_leg_joints,
             model: model.clone(),
         })
     }
@@ -362,7 +359,7 @@ impl Rig {
         let l = self.feet[side];
         let slip = self.sole[side]
             .iter()
-            .map(|p| (poses[l] * p - self.stance[l] * p).norm())
+            .map(|(k, p)| (poses[*k] * p - self.stance[*k] * p).norm())
             .fold(0.0, f64::max);
         let up = poses[l].rotation * Vector3::z();
         (slip, up.z.clamp(-1.0, 1.0).acos())
@@ -376,11 +373,8 @@ impl Rig {
     fn pose(&self, x: &[f64; NV]) -> (Isometry3<f64>, [f64; JOINT_COUNT]) {
         let q: [f64; JOINT_COUNT] = std::array::from_fn(|j| x[j]);
         let t = Translation3::new(x[JOINT_COUNT], x[JOINT_COUNT + 1], x[JOINT_COUNT + 2]);
-        let r = UnitQuaternion::from_scaled_axis(Vector3::new(
-            x[JOINT_COUNT + 3],
-            x[JOINT_COUNT + 4],
-            x[JOINT_COUNT + 5],
-        ));
+        let r =
+            UnitQuaternion::from_scaled_axis(Vector3::new(x[JOINT_COUNT + 3], x[JOINT_COUNT + 4], x[JOINT_COUNT + 5]));
         (Isometry3::from_parts(t, r), q)
     }
 
@@ -442,9 +436,8 @@ impl Rig {
             if side == 1 && !t.double {
                 continue;
             }
-            let l = self.feet[side];
-            for p in &self.sole[side] {
-                let d = poses[l] * p - self.stance[l] * p;
+            for (l, p) in &self.sole[side] {
+                let d = poses[*l] * p - self.stance[*l] * p;
                 out.extend(d.iter().map(|v| W_FOOT * v));
             }
         }
@@ -572,6 +565,17 @@ impl Rig {
 /// tips over the support foot's edge, measured).
 fn upright_torso(w: f64) -> Vec<(Keypoint, Keypoint, Vector3<f64>, f64)> {
     vec![(Keypoint::Pelvis, Keypoint::Neck, Vector3::z(), w)]
+}
+
+/// `v` tilted at most `max` from the vertical (same azimuth).
+fn limit_tilt(v: &Vector3<f64>, max: f64) -> Vector3<f64> {
+    let tilt = v.z.clamp(-1.0, 1.0).acos();
+    if tilt <= max {
+        return *v;
+    }
+    let h = v.xy();
+    let h = if h.norm() > 1e-9 { h / h.norm() } else { Vector2::x() };
+    Vector3::new(h.x * max.sin(), h.y * max.sin(), max.cos())
 }
 
 fn min_jerk(s: f64) -> f64 {
@@ -720,6 +724,9 @@ pub fn retarget_balanced(
         let ankle = placed[Keypoint::RightAnkle.index()] + blend(f, 0) + strike * bump(f);
         let toe = placed[Keypoint::RightToe.index()] + blend(f, 1) + strike * bump(f);
         let mut dirs = human_dirs(&placed, &TORSO_DIRS, W_DIR);
+        for d in dirs.iter_mut() {
+            d.2 = limit_tilt(&d.2, TORSO_MAX_TILT_RAD);
+        }
         dirs.extend(human_dirs(&placed, &ARM_DIRS, W_ARM));
         dirs.extend(human_dirs(&placed, &SWING_DIRS, W_DIR));
         let t = Targets {
@@ -729,7 +736,7 @@ pub fn retarget_balanced(
             com_weight: W_COM_PULL,
             rect: sup,
             dirs,
-            yaw: human_yaw(f),
+            yaw: human_yaw(f).clamp(-PELVIS_MAX_YAW_RAD, PELVIS_MAX_YAW_RAD),
             clearance: true,
             prev: x,
         };
@@ -795,18 +802,26 @@ pub fn retarget_balanced(
             .map(|j| (b[j] - a[j]).abs() / dt / (SPEED_FRACTION * rig.no_load[j]))
             .fold(0.0, f64::max)
     };
+    // The two hand-overs (shift-in -> swing, swing -> shift-out) get their own intervals,
+    // as long as their joints' speeds need.
+    let handover = |i: usize| i == n_shift + 1 || i == n_shift + 2 + (land - lift);
     let mut seg_scale = [1.0_f64; 3];
     for i in 1..out.len() {
         let (dt, seg) = dts[i];
-        seg_scale[seg] = seg_scale[seg].max(ratio(&out[i - 1].1, &out[i].1, dt));
+        let r = ratio(&out[i - 1].1, &out[i].1, dt);
+        if handover(i) {
+            dts[i].0 = dt * r.max(1.0);
+        } else {
+            seg_scale[seg] = seg_scale[seg].max(r);
+        }
     }
-    if !seg_scale.iter().all(|v| v.is_finite()) {
+    if !seg_scale.iter().chain(dts.iter().map(|d| &d.0)).all(|v| v.is_finite()) {
         return Err(fail("non-finite joint speed".into()));
     }
     let time_scale = seg_scale[1];
     let mut t_acc = 0.0;
     for i in 0..out.len() {
-        t_acc += dts[i].0 * seg_scale[dts[i].1];
+        t_acc += dts[i].0 * if handover(i) { 1.0 } else { seg_scale[dts[i].1] };
         out[i].0 = t_acc;
     }
     let t_in_end = out[n_shift].0;
@@ -907,7 +922,7 @@ pub fn retarget_balanced(
         robot_config_fnv1a64: format!("{:016x}", cfg.fingerprint()),
         retarget: info,
     };
-    let gains = kick_gains(cfg, &rig, relax_s);
+    let gains = kick_gains(cfg, relax_s);
     Ok(Balanced {
         reference: ReferenceMotion::new(meta, frames)?.with_gains(gains.clone())?,
         gains,
@@ -917,7 +932,9 @@ pub fn retarget_balanced(
 /// The ball where the kicking toe meets it: centre one radius up, along the foot's
 /// horizontal motion `v`, with the toe [`BALL_PENETRATION_M`] inside.
 fn ball_at(toe: &Point3<f64>, v: &Vector3<f64>) -> [f64; 3] {
-    let dir = Vector3::new(v.x, v.y, 0.0).try_normalize(1e-9).unwrap_or_else(Vector3::x);
+    let dir = Vector3::new(v.x, v.y, 0.0)
+        .try_normalize(1e-9)
+        .unwrap_or_else(Vector3::x);
     let r = BALL_RADIUS_M;
     let inside = r - BALL_PENETRATION_M;
     let dz = r - toe.z;
@@ -938,7 +955,7 @@ fn strike_offset(rig: &Rig, toe: &Point3<f64>) -> Vector3<f64> {
         })
     };
     // The toe low enough to meet a ball lying on the ground, above the floor.
-    let z = toe.z.clamp(SWING_FLOOR_M + 0.01, KICK_TOE_MAX_Z_M);
+    let z = toe.z.clamp(KICK_TOE_MAX_Z_M - 0.01, KICK_TOE_MAX_Z_M);
     let lift = Vector3::new(0.0, 0.0, z - toe.z);
     for i in 0..60 {
         for k in 0..=i {
@@ -952,10 +969,11 @@ fn strike_offset(rig: &Rig, toe: &Point3<f64>) -> Vector3<f64> {
     lift
 }
 
-/// The gain profile of a balanced kick: the support (left) leg's MX servos at
-/// [`MAX_P_GAIN`] from the start of the weight shift to the end of the shift back,
-/// configured gains from `relax_s` on (both feet down, the CoM back over the stance).
-pub fn kick_gains(cfg: &RobotConfig, rig: &Rig, relax_s: f64) -> GainProfile {
+/// The gain profile of a balanced kick: every MX servo (the support leg's first: at
+/// P = 64 a leg is less stiff than gravity, issue 10) at [`MAX_P_GAIN`] from the start
+/// of the weight shift to the end of the shift back, the configured gains from `relax_s`
+/// on (both feet down, the CoM back over the stance).
+pub fn kick_gains(cfg: &RobotConfig, relax_s: f64) -> GainProfile {
     let base = configured_p_gains(cfg);
     let mut stiff = base;
     for j in 0..JOINT_COUNT {
@@ -966,7 +984,7 @@ pub fn kick_gains(cfg: &RobotConfig, rig: &Rig, relax_s: f64) -> GainProfile {
     GainProfile {
         phases: vec![
             GainPhase {
-                name: "support_leg_stiff".into(),
+                name: "kick_stiff".into(),
                 from_s: 0.0,
                 p_gain: stiff,
             },

@@ -187,7 +187,11 @@ pub fn detect(clip: &mut KeypointClip, kick: KickFoot) -> Result<ClipEvents, Mot
         return Err(fail(format!("the human leg length is {leg} m")));
     }
     let mut lows: Vec<f64> = (0..n)
-        .map(|f| clip.point(f, Keypoint::LeftAnkle).z.min(clip.point(f, Keypoint::RightAnkle).z))
+        .map(|f| {
+            clip.point(f, Keypoint::LeftAnkle)
+                .z
+                .min(clip.point(f, Keypoint::RightAnkle).z)
+        })
         .collect();
     lows.sort_by(f64::total_cmp);
     let ground = lows[n / 20];
@@ -208,8 +212,23 @@ pub fn detect(clip: &mut KeypointClip, kick: KickFoot) -> Result<ClipEvents, Mot
             foot.name()
         )));
     }
-    let lift_frame = (0..kick_frame).rev().find(|&f| kick_contact[f]).map_or(0, |f| f + 1);
-    let land_frame = (kick_frame + 1..n).find(|&f| kick_contact[f]).map_or(n - 1, |f| f - 1);
+    // The swing: the kicking foot off the ground around the kick, inside the support
+    // foot's contact around the kick (a run-up's steps before the plant are not the kick).
+    let mut lift_frame = (0..kick_frame).rev().find(|&f| kick_contact[f]).map_or(0, |f| f + 1);
+    let mut land_frame = (kick_frame + 1..n).find(|&f| kick_contact[f]).map_or(n - 1, |f| f - 1);
+    let plant = (0..=kick_frame).rev().find(|&f| support_contact[f]).map(|last| {
+        let first = (0..=last)
+            .rev()
+            .take_while(|&f| support_contact[f])
+            .last()
+            .unwrap_or(last);
+        let end = (last..n).take_while(|&f| support_contact[f]).last().unwrap_or(last);
+        (first, end)
+    });
+    if let Some((first, end)) = plant {
+        lift_frame = lift_frame.max(first);
+        land_frame = land_frame.min(end.max(kick_frame + 1).min(n - 1));
+    }
     if land_frame + 1 - lift_frame < MIN_SWING_FRAMES {
         return Err(fail(format!(
             "the kicking foot is off the ground for {} frame(s) ({lift_frame}..={land_frame}), fewer than {MIN_SWING_FRAMES}",
@@ -226,7 +245,9 @@ pub fn detect(clip: &mut KeypointClip, kick: KickFoot) -> Result<ClipEvents, Mot
     let toe = clip.point(kick_frame, kick_toe);
     let (a, b) = (kick_frame.saturating_sub(1), (kick_frame + 1).min(n - 1));
     let v = clip.point(b, kick_toe) - clip.point(a, kick_toe);
-    let dir = Vector3::new(v.x, v.y, 0.0).try_normalize(1e-9).unwrap_or_else(Vector3::x);
+    let dir = Vector3::new(v.x, v.y, 0.0)
+        .try_normalize(1e-9)
+        .unwrap_or_else(Vector3::x);
     let r = BALL_RADIUS_M;
     let ball = Point3::new(toe.x + dir.x * r, toe.y + dir.y * r, ground + r);
     Ok(ClipEvents {

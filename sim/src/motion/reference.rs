@@ -714,7 +714,10 @@ mod tests {
         let back = ReferenceMotion::from_json(&text, "g.json").unwrap();
         assert_eq!(back, r);
         assert_eq!(back.gain_profile(&cfg), g);
-        assert_eq!(back.gain_profile(&cfg).at(0.2).p_gain[cfg.joint_index("LeftKneePitch").unwrap()], 200);
+        assert_eq!(
+            back.gain_profile(&cfg).at(0.2).p_gain[cfg.joint_index("LeftKneePitch").unwrap()],
+            200
+        );
     }
 
     #[test]
@@ -728,7 +731,9 @@ mod tests {
         // Through the file, the error names the file.
         let mut v: serde_json::Value = serde_json::from_str(&r.to_json()).unwrap();
         v["gains"] = serde_json::to_value(&g).unwrap();
-        let e = ReferenceMotion::from_json(&v.to_string(), "g.json").unwrap_err().to_string();
+        let e = ReferenceMotion::from_json(&v.to_string(), "g.json")
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("g.json: ") && e.contains("clip's end"), "{e}");
         // A value the robot cannot take is refused by check_robot, naming the joint.
         g.phases[1].from_s = 0.1;

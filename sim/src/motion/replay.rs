@@ -333,7 +333,11 @@ pub fn open_loop_episode_with(
         upright: crate::eval_support::is_upright(&end),
         hit,
         ball_travel_m: (b[0] - ball0[0]).hypot(b[1] - ball0[1]),
-        pose_rmse_deg: if nq > 0 { (sq / nq as f64).sqrt().to_degrees() } else { 0.0 },
+        pose_rmse_deg: if nq > 0 {
+            (sq / nq as f64).sqrt().to_degrees()
+        } else {
+            0.0
+        },
         tilt_deg: end.tilt_rad.to_degrees(),
         min_fall_ratio: end.min_fall_ratio,
         max_tilt_deg: max_tilt,
