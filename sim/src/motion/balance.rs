@@ -18,8 +18,9 @@
 //! 4 phases    shift-in (SHIFT_S, both feet down, the CoM moves over the support pads),
 //!             swing (the human's lift-off..landing, single support), shift-out (back to
 //!             the stance CoM); a robot cannot shift its weight as a human does, by falling
-//! 5 solve     per frame, damped Gauss-Newton (Levenberg-Marquardt) over the 25 joints and
-//!             the floating base (pelvis position + rotation vector), Jacobians by central
+//! 5 solve     per frame, damped Gauss-Newton (Levenberg-Marquardt) over the 25 joints, the
+//!             floating base following from the support foot held exactly on its stance
+//!             pose (the chain rooted at the support foot), Jacobians by central
 //!             differences of RobotModel's forward kinematics, warm-started from the
 //!             previous frame, joint limits held by projection (JOINT_MARGIN_RAD inside
 //!             Table 2), residuals (weights below):
@@ -52,7 +53,7 @@
 use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
 use marta_runtime::gains::{configured_p_gains, GainPhase, GainProfile, MAX_P_GAIN};
-use nalgebra::{DMatrix, DVector, Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{DMatrix, DVector, Isometry3, Point3, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::events::{self, ClipEvents, KickFoot};
@@ -71,12 +72,16 @@ pub const SPEED_FRACTION: f64 = 0.35;
 pub const SHIFT_S: f64 = 2.0;
 /// Still frames at the end (both feet down, servos relaxed), s.
 pub const SETTLE_S: f64 = 0.4;
+/// The lift-off (last shift-in frame -> first swing frame) and the set-down take at
+/// least this long, s: a quick abduction of the swing leg rolls the body over the
+/// support foot's 6.8 cm wide edge (measured open-loop).
+pub const HANDOVER_MIN_S: f64 = 0.6;
 /// Frame period of the inserted (shift) phases, s.
 pub const SHIFT_DT_S: f64 = 0.02;
 /// Smallest distance between a swing-leg capsule and a support-leg capsule, m.
 pub const LEG_CLEARANCE_M: f64 = 0.02;
 /// How far the kicking toe goes into the ball at the kick instant, m.
-pub const BALL_PENETRATION_M: f64 = 0.03;
+pub const BALL_PENETRATION_M: f64 = 0.02;
 /// Smallest gap between the ball and either standing foot, m.
 pub const BALL_CLEARANCE_M: f64 = 0.015;
 /// Highest the kicking toe may be at the kick instant (the ball lies on the ground), m.
@@ -92,17 +97,19 @@ pub const PELVIS_MAX_YAW_RAD: f64 = 0.2618;
 pub const JOINT_MARGIN_RAD: f64 = 0.0175;
 
 // Residual weights (per m, per unit vector, per rad).
-const W_FOOT: f64 = 1000.0;
-const W_COM_HINGE: f64 = 400.0;
-const W_COM_PULL: f64 = 40.0;
-const W_KICK: f64 = 40.0;
+const W_FOOT: f64 = 5000.0;
+const W_COM_HINGE: f64 = 4000.0;
+const W_COM_PULL: f64 = 150.0;
+const W_KICK: f64 = 20.0;
 const W_FLOOR: f64 = 300.0;
 const W_CLEAR: f64 = 20000.0;
 const W_DIR: f64 = 0.6;
-const W_UPRIGHT: f64 = 1.5;
+const W_TORSO: f64 = 5.0;
+const W_UPRIGHT: f64 = 20.0;
 const W_YAW: f64 = 0.5;
 const W_SMOOTH: f64 = 1.5;
-const W_TOE: f64 = 15.0;
+const W_TOE: f64 = 8.0;
+const W_STRIKE: f64 = 200.0;
 const W_LEVEL: f64 = 2.0;
 const W_ARM: f64 = 0.2;
 const W_POSTURE: f64 = 0.05;
@@ -370,12 +377,14 @@ impl Rig {
         (p.x - rect[0]).min(rect[1] - p.x).min(p.y - rect[2]).min(rect[3] - p.y)
     }
 
+    /// The pose of a state: the joints from `x`, the floating base from the support foot,
+    /// which is exactly on its stance pose (the chain is rooted at the support foot; the
+    /// base part of `x` is not used).
     fn pose(&self, x: &[f64; NV]) -> (Isometry3<f64>, [f64; JOINT_COUNT]) {
         let q: [f64; JOINT_COUNT] = std::array::from_fn(|j| x[j]);
-        let t = Translation3::new(x[JOINT_COUNT], x[JOINT_COUNT + 1], x[JOINT_COUNT + 2]);
-        let r =
-            UnitQuaternion::from_scaled_axis(Vector3::new(x[JOINT_COUNT + 3], x[JOINT_COUNT + 4], x[JOINT_COUNT + 5]));
-        (Isometry3::from_parts(t, r), q)
+        let rel = self.model.forward_kinematics(&Isometry3::identity(), &q);
+        let l = self.feet[0];
+        (self.stance[l] * rel[l].inverse(), q)
     }
 
     fn project(&self, x: &mut [f64; NV]) {
@@ -400,6 +409,8 @@ struct Targets {
     double: bool,
     /// Kicking ankle and toe targets, world (single support).
     kick: Option<(Point3<f64>, Point3<f64>)>,
+    /// Weight of the toe target (heavier at the kick instant).
+    toe_weight: f64,
     /// CoM ground-projection target and its weight; the hinge rectangle.
     com: Vector2<f64>,
     com_weight: f64,
@@ -442,7 +453,7 @@ impl Rig {
             }
         }
         if let Some((ankle, toe)) = t.kick {
-            for (k, target, w) in [(Keypoint::RightAnkle, ankle, W_KICK), (Keypoint::RightToe, toe, W_TOE)] {
+            for (k, target, w) in [(Keypoint::RightAnkle, ankle, W_KICK), (Keypoint::RightToe, toe, t.toe_weight)] {
                 let d = kp[k.index()] - target;
                 out.extend(d.iter().map(|v| w * v));
             }
@@ -705,10 +716,11 @@ pub fn retarget_balanced(
         let t = Targets {
             double: true,
             kick: None,
+            toe_weight: 0.0,
             com,
             com_weight: W_COM_PULL * 4.0,
             rect: both,
-            dirs: upright_torso(W_DIR),
+            dirs: upright_torso(W_TORSO),
             yaw: 0.0,
             clearance: false,
             prev: x,
@@ -723,7 +735,7 @@ pub fn retarget_balanced(
         let placed = place(f);
         let ankle = placed[Keypoint::RightAnkle.index()] + blend(f, 0) + strike * bump(f);
         let toe = placed[Keypoint::RightToe.index()] + blend(f, 1) + strike * bump(f);
-        let mut dirs = human_dirs(&placed, &TORSO_DIRS, W_DIR);
+        let mut dirs = human_dirs(&placed, &TORSO_DIRS, W_TORSO);
         for d in dirs.iter_mut() {
             d.2 = limit_tilt(&d.2, TORSO_MAX_TILT_RAD);
         }
@@ -732,6 +744,7 @@ pub fn retarget_balanced(
         let t = Targets {
             double: false,
             kick: Some((ankle, toe)),
+            toe_weight: if f == kick { W_STRIKE } else { W_TOE },
             com: sup_centre,
             com_weight: W_COM_PULL,
             rect: sup,
@@ -754,10 +767,11 @@ pub fn retarget_balanced(
         let t = Targets {
             double: true,
             kick: None,
+            toe_weight: 0.0,
             com,
             com_weight: W_COM_PULL * 4.0,
             rect: both,
-            dirs: upright_torso(W_DIR),
+            dirs: upright_torso(W_TORSO),
             yaw: 0.0,
             clearance: false,
             prev: x,
@@ -810,7 +824,7 @@ pub fn retarget_balanced(
         let (dt, seg) = dts[i];
         let r = ratio(&out[i - 1].1, &out[i].1, dt);
         if handover(i) {
-            dts[i].0 = dt * r.max(1.0);
+            dts[i].0 = (dt * r.max(1.0)).max(HANDOVER_MIN_S);
         } else {
             seg_scale[seg] = seg_scale[seg].max(r);
         }
