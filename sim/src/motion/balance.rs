@@ -388,8 +388,8 @@ impl Rig {
     }
 
     fn project(&self, x: &mut [f64; NV]) {
-        for j in 0..JOINT_COUNT {
-            x[j] = x[j].clamp(self.limits[j].0, self.limits[j].1);
+        for (v, (lo, hi)) in x.iter_mut().zip(&self.limits) {
+            *v = v.clamp(*lo, *hi);
         }
     }
 
@@ -453,7 +453,10 @@ impl Rig {
             }
         }
         if let Some((ankle, toe)) = t.kick {
-            for (k, target, w) in [(Keypoint::RightAnkle, ankle, W_KICK), (Keypoint::RightToe, toe, t.toe_weight)] {
+            for (k, target, w) in [
+                (Keypoint::RightAnkle, ankle, W_KICK),
+                (Keypoint::RightToe, toe, t.toe_weight),
+            ] {
                 let d = kp[k.index()] - target;
                 out.extend(d.iter().map(|v| w * v));
             }
@@ -493,12 +496,8 @@ impl Rig {
         let dy = (yaw - t.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
         out.push(W_YAW * dy);
         // Smoothness, posture, toes flat.
-        for j in 0..NV {
-            out.push(W_SMOOTH * (x[j] - t.prev[j]));
-        }
-        for j in 0..JOINT_COUNT {
-            out.push(W_POSTURE * (x[j] - self.neutral[j]));
-        }
+        out.extend(x.iter().zip(&t.prev).map(|(a, b)| W_SMOOTH * (a - b)));
+        out.extend(x.iter().zip(&self.neutral).map(|(a, b)| W_POSTURE * (a - b)));
         for &toe in &self.toes {
             let j = self.model.links[toe].parent_joint.map(|i| self.model.joints[i].order);
             if let Some(j) = j {
@@ -990,10 +989,8 @@ fn strike_offset(rig: &Rig, toe: &Point3<f64>) -> Vector3<f64> {
 pub fn kick_gains(cfg: &RobotConfig, relax_s: f64) -> GainProfile {
     let base = configured_p_gains(cfg);
     let mut stiff = base;
-    for j in 0..JOINT_COUNT {
-        if stiff[j] != 0 {
-            stiff[j] = MAX_P_GAIN;
-        }
+    for p in stiff.iter_mut().filter(|p| **p != 0) {
+        *p = MAX_P_GAIN;
     }
     GainProfile {
         phases: vec![

@@ -183,7 +183,7 @@ pub fn detect(clip: &mut KeypointClip, kick: KickFoot) -> Result<ClipEvents, Mot
     let (kick_ankle, sup_ankle, kick_toe) = (Keypoint::RightAnkle, Keypoint::LeftAnkle, Keypoint::RightToe);
     let n = clip.len();
     let leg = leg_length(clip);
-    if !(leg > 1e-3) {
+    if leg.partial_cmp(&1e-3) != Some(std::cmp::Ordering::Greater) {
         return Err(fail(format!("the human leg length is {leg} m")));
     }
     let mut lows: Vec<f64> = (0..n)

@@ -274,7 +274,11 @@ impl ReferenceMotion {
             };
             g.check_shape().map_err(|e| bad(e.to_string()))?;
             let d = self.duration_s();
-            if let Some(p) = g.phases.iter().find(|p| !(p.from_s < d)) {
+            if let Some(p) = g
+                .phases
+                .iter()
+                .find(|p| p.from_s.partial_cmp(&d) != Some(std::cmp::Ordering::Less))
+            {
                 return Err(bad(format!(
                     "gain profile phase \"{}\" starts at {} s, at or after the clip's end ({d} s)",
                     p.name, p.from_s

@@ -311,7 +311,12 @@ pub fn open_loop_episode_with(
         );
         let s = probe.snapshot(&robot);
         max_tilt = max_tilt.max(s.tilt_rad.to_degrees());
-        if tilted_at.is_none() && !(s.tilt_rad.to_degrees() < crate::eval_support::UPRIGHT_MAX_TILT_DEG) {
+        if tilted_at.is_none()
+            && s.tilt_rad
+                .to_degrees()
+                .partial_cmp(&crate::eval_support::UPRIGHT_MAX_TILT_DEG)
+                != Some(std::cmp::Ordering::Less)
+        {
             tilted_at = Some(s.t_s);
         }
         if let Some(b) = s.ball {
