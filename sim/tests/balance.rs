@@ -333,3 +333,22 @@ fn open_loop_replay_of_the_balanced_synthetic_kick_stays_up_and_hits() {
     let _ = balance::COM_MARGIN_M;
     let _ = JOINT_COUNT;
 }
+
+#[test]
+fn open_loop_replay_is_seeded_and_sees_the_deepmimic_reference_fall() {
+    // Today's DeepMimic reference (per-joint IK) played open-loop: measured over 50
+    // seeds, 0 % upright and 100 % hit (sim/data/motion/README.md). Two seeds here, on
+    // two threads and on one: the same numbers.
+    let cfg = Arc::new(cfg());
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/motion/kick_ref.json");
+    let r = marta_sim::motion::ReferenceMotion::load(&path).unwrap();
+    let a = replay::open_loop(&r, cfg.clone(), 2, 3, 2).unwrap();
+    let b = replay::open_loop(&r, cfg, 2, 3, 1).unwrap();
+    assert_eq!(a.per_episode, b.per_episode);
+    assert!(!a.gain_profile, "kick_ref.json carries no gain profile");
+    assert_eq!(a.upright_pct, 0.0, "{:#?}", a.per_episode);
+    assert_eq!(a.hit_pct, 100.0, "{:#?}", a.per_episode);
+    for e in &a.per_episode {
+        assert!(e.tilted_at_s.is_some() && e.ball_travel_m > 0.1, "{e:?}");
+    }
+}

@@ -290,7 +290,7 @@ pub fn animate(a: &AnimateArgs) -> anyhow::Result<()> {
     let every = a.every.max(1);
     let mut k = 0usize;
     let ep = replay::open_loop_episode_with(&r, &cfg, &model, &probe, 0, a.seed, &mut |robot, clip_t| {
-        if k % every == 0 {
+        if k.is_multiple_of(every) {
             shots.push(Shot {
                 t_s: robot.time_s(),
                 clip_t,
