@@ -683,7 +683,7 @@ fn config_jobs(w: &World) -> Vec<Job> {
             (
                 "run",
                 [
-                    os(&["run", "--seconds", "0.2", "--ramp", "0.1", "--hold", "0.1", "--json"]),
+                    os(&["run", "--seconds", "0.2", "--ramp", "0.2", "--hold", "0.1", "--json"]),
                     vec!["--config".into(), p(&path), "--policy".into(), p(&w.hold)],
                     vec!["--log".into(), p(&log)],
                 ]
@@ -953,7 +953,7 @@ fn policy_jobs(w: &World) -> Vec<Job> {
         let log = w.file("policies", &format!("{}.log", c.name));
         let run = with_args(
             [
-                os(&["run", "--seconds", "0.3", "--ramp", "0.1", "--hold", "0.1", "--json"]),
+                os(&["run", "--seconds", "0.3", "--ramp", "0.2", "--hold", "0.1", "--json"]),
                 vec![
                     "--config".into(),
                     p(&w.config),
@@ -1006,7 +1006,7 @@ fn policy_jobs(w: &World) -> Vec<Job> {
                 "--seconds",
                 "0.1",
                 "--ramp",
-                "0.1",
+                "0.2",
                 "--hold",
                 "0.1",
             ]),
@@ -1247,7 +1247,7 @@ fn log_jobs(w: &World) -> Vec<Job> {
     let base_log = w.file("logs", "base.log");
     let o = exec(
         &[
-            os(&["run", "--seconds", "1.6", "--ramp", "0.1", "--hold", "0.1", "--config"]),
+            os(&["run", "--seconds", "1.6", "--ramp", "0.2", "--hold", "0.1", "--config"]),
             vec![
                 p(&w.config),
                 "--policy".into(),
@@ -1474,7 +1474,7 @@ fn reference_jobs(w: &World) -> Vec<Job> {
                         "--out".into(),
                         p(&png),
                     ],
-                    os(&["--width", "300", "--height", "200"]),
+                    os(&["--width", "400", "--height", "400"]),
                 ]
                 .concat(),
             ),
@@ -1504,7 +1504,7 @@ fn reference_jobs(w: &World) -> Vec<Job> {
                         "--seconds",
                         "0.1",
                         "--ramp",
-                        "0.1",
+                        "0.2",
                         "--hold",
                         "0.1",
                     ]),
