@@ -39,7 +39,7 @@ use std::time::{Duration, Instant};
 
 use marta_config::{RobotConfig, JOINT_COUNT};
 use marta_runtime::contract::{keys, Contract, OBS_SIZE};
-use marta_runtime::recorder::{LogHeader, Record, Recorder};
+use marta_runtime::recorder::LogHeader;
 use marta_runtime::safety::SafetyConfig;
 use prost::Message;
 use serde::Deserialize;
@@ -1171,22 +1171,28 @@ fn make_log(base: &[u8], c: &LogCase, path: &Path) -> Result<(), String> {
         return Ok(());
     }
     if c.header_joints.is_some() || c.header_period_s.is_some() {
-        let n = c.header_joints.unwrap_or(JOINT_COUNT);
-        let header = LogHeader {
-            joints: (0..n).map(|k| format!("X{k}")).collect(),
-            period_s: c.header_period_s.unwrap_or(0.01),
-            obs_layout: marta_runtime::contract::obs_layout_string(),
-            source: format!("campaign {}", c.name),
-        };
-        let mut rec = Recorder::create(path, &header).map_err(|e| e.to_string())?;
-        for k in 0..60u64 {
-            rec.record(&Record {
-                cycle: k,
-                t_ns: k * 10_000_000,
-                ..Record::default()
-            });
+        // The recorder refuses to write such a header: the base log's header is rewritten
+        // (version 2: "MARTALOG" | u32 version | u32 header length | u32 CRC-32 of the
+        // header | JSON header), its CRC made valid, so only the contents are wrong.
+        if marta_runtime::recorder::VERSION != 2 {
+            return Err("corpus error: header rewriting knows log format version 2".into());
         }
-        rec.finish().map_err(|e| e.to_string())?;
+        let hlen = u32::from_le_bytes(base[12..16].try_into().unwrap()) as usize;
+        let mut header: LogHeader =
+            serde_json::from_slice(&base[20..20 + hlen]).map_err(|e| format!("corpus error: {e}"))?;
+        if let Some(n) = c.header_joints {
+            header.joints = (0..n).map(|k| format!("X{k}")).collect();
+        }
+        if let Some(p) = c.header_period_s {
+            header.period_s = p;
+        }
+        let json = serde_json::to_vec(&header).unwrap();
+        let mut b = base[..12].to_vec();
+        b.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        b.extend_from_slice(&crc32(&json).to_le_bytes());
+        b.extend_from_slice(&json);
+        b.extend_from_slice(&base[20 + hlen..]);
+        std::fs::write(path, b).unwrap();
         return Ok(());
     }
     let mut b = base.to_vec();
@@ -1571,7 +1577,8 @@ struct ArgCommand {
     /// the machine's load: real-time virtual buses).
     #[serde(default = "yes")]
     base_checked: bool,
-    /// Numeric options (without `--`) and the bad values tried on each beyond `bad`.
+    /// Numeric options (without `--`) and the bad values tried on each beyond `bad`
+    /// (`!v`: v is valid for this option and not tried).
     numeric: BTreeMap<String, Vec<String>>,
     /// Options that take a value that is not a number (paths, names, enums).
     #[serde(default)]
@@ -1707,7 +1714,10 @@ fn arg_jobs(w: &World) -> Vec<Job> {
         }
         for (opt, extra) in &c.numeric {
             let flag = format!("--{opt}");
-            for bad in cases.bad.iter().chain(extra) {
+            // `!v` in an option's list: v is valid for it (`--pelvis-travel -1`).
+            let valid: Vec<&str> = extra.iter().filter_map(|v| v.strip_prefix('!')).collect();
+            let values = cases.bad.iter().chain(extra.iter().filter(|v| !v.starts_with('!')));
+            for bad in values.filter(|v| !valid.contains(&v.as_str())) {
                 // Replace the option's value in the base, or add it.
                 let mut args = base.clone();
                 match args.iter().position(|a| a == flag.as_str()) {
