@@ -471,7 +471,9 @@ fn log_is_safe(log: &Path, cfg: &RobotConfig) -> Vec<String> {
                 ));
             }
             let step = (t - prev[j]).abs();
-            if !(step <= limits[j] * 1.001 + 1e-6) {
+            // Written so that a NaN step fails it.
+            let within_rate = step <= limits[j] * 1.001 + 1e-6;
+            if !within_rate {
                 f.push(format!(
                     "unsafe step written: cycle {} {} moved {step} rad in one cycle, the guard's limit is {} rad",
                     r.cycle, joint.name, limits[j]
