@@ -198,7 +198,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_line(&e));
             if e.downcast_ref::<ConfigFailure>().is_some() {
                 ExitCode::from(2)
             } else {
@@ -208,9 +208,53 @@ fn main() -> ExitCode {
     }
 }
 
+/// The error and its causes on one line, each cause said once: a cause whose text its
+/// context already carries (an error type that prints its source in its own message, as
+/// `thiserror`'s `"...: {0}"` with `#[source]` does) is not repeated, as anyhow's `{:#}`
+/// would.
+fn error_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.is_empty() {
+            line = text;
+        } else if !line.contains(&text) {
+            line.push_str(": ");
+            line.push_str(&text);
+        }
+    }
+    line
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_error_line_says_each_cause_once() {
+        /// An error that prints its source in its own message (as thiserror's `{0}` does).
+        #[derive(Debug)]
+        struct Outer(std::io::Error);
+        impl std::fmt::Display for Outer {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                write!(f, "metadata key x is refused: {}", self.0)
+            }
+        }
+        impl std::error::Error for Outer {
+            fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+                Some(&self.0)
+            }
+        }
+        let io = std::io::Error::other("not a whole number");
+        let e = anyhow::Error::new(Outer(io)).context("cannot load policy p.onnx");
+        assert_eq!(
+            error_line(&e),
+            "cannot load policy p.onnx: metadata key x is refused: not a whole number"
+        );
+        // Causes that are not in the context are kept, in order.
+        let e = anyhow::anyhow!("no such file").context("cannot read p.onnx");
+        assert_eq!(error_line(&e), "cannot read p.onnx: no such file");
+    }
 
     /// Every subcommand, with its path from `marta`.
     fn leaves(cmd: &clap::Command, path: Vec<String>, out: &mut Vec<(Vec<String>, clap::Command)>) {
