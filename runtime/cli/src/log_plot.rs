@@ -26,6 +26,13 @@ pub fn run(a: PlotArgs) -> anyhow::Result<()> {
     crate::plot::register_font()?;
     let log = read_log(&a.log)?;
     anyhow::ensure!(!log.records.is_empty(), "{}: no records", a.log.display());
+    if let Some(why) = log.damage() {
+        eprintln!(
+            "warning: {}: {why}; plotting the {} intact records",
+            a.log.display(),
+            log.records.len()
+        );
+    }
     let names: Vec<String> = if a.joints.is_empty() {
         log.header
             .joints

@@ -148,12 +148,7 @@ fn parse() -> Result<Cli, ExitCode> {
         Err(e) if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) => e.exit(),
         Err(e) if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => e.exit(),
         Err(e) => {
-            let text = e.render().to_string();
-            let line = text
-                .lines()
-                .find(|l| !l.trim().is_empty())
-                .unwrap_or("error: bad arguments");
-            eprintln!("{line}");
+            eprintln!("{}", usage_line(&e.render().to_string()));
             Err(ExitCode::from(2))
         }
     }
@@ -208,6 +203,20 @@ fn main() -> ExitCode {
     }
 }
 
+/// clap's error as one line: its first line, and when that line ends in a colon (the
+/// missing required arguments, a list), the listed items after it.
+fn usage_line(text: &str) -> String {
+    let mut lines = text.lines().skip_while(|l| l.trim().is_empty());
+    let Some(first) = lines.next() else {
+        return "error: bad arguments".into();
+    };
+    if !first.trim_end().ends_with(':') {
+        return first.to_string();
+    }
+    let items: Vec<&str> = lines.take_while(|l| !l.trim().is_empty()).map(str::trim).collect();
+    format!("{} {}", first.trim_end(), items.join(", "))
+}
+
 /// The error and its causes on one line, each cause said once: a cause whose text its
 /// context already carries (an error type that prints its source in its own message, as
 /// `thiserror`'s `"...: {0}"` with `#[source]` does) is not repeated, as anyhow's `{:#}`
@@ -229,6 +238,15 @@ fn error_line(e: &anyhow::Error) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_missing_required_argument_is_named_on_the_one_line() {
+        let e = Cli::try_parse_from(["marta", "run"]).unwrap_err();
+        let line = usage_line(&e.render().to_string());
+        assert!(line.contains("--policy") && !line.contains('\n'), "{line}");
+        let e = Cli::try_parse_from(["marta", "run", "--policy", "p", "--seconds", "nan"]).unwrap_err();
+        assert!(usage_line(&e.render().to_string()).contains("--seconds"));
+    }
 
     #[test]
     fn an_error_line_says_each_cause_once() {

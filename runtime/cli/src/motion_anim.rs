@@ -282,8 +282,7 @@ struct Shot {
 pub fn animate(a: &AnimateArgs) -> anyhow::Result<()> {
     crate::plot::register_font()?;
     let cfg = Arc::new(load_config(&a.config)?);
-    let r = ReferenceMotion::load(&a.reference)?;
-    r.check_robot(&cfg)?;
+    let r = ReferenceMotion::load_checked(&a.reference, &cfg)?;
     let model = Arc::new(RobotModel::new(&cfg)?);
     let probe = marta_sim::eval_support::EvalProbe::new(&cfg, &model)?;
     let mut shots = Vec::new();

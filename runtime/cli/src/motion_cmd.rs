@@ -118,6 +118,9 @@ pub struct RetargetArgs {
 /// `marta motion plot`
 #[derive(Debug, Args)]
 pub struct PlotArgs {
+    /// The robot configuration (the reference is checked against it).
+    #[arg(long, default_value_os_t = marta_config::default_config_path())]
+    config: PathBuf,
     /// The reference motion.
     #[arg(long = "ref")]
     reference: PathBuf,
@@ -342,7 +345,7 @@ fn retarget(a: RetargetArgs) -> anyhow::Result<()> {
 
 fn replay(a: ReplayArgs) -> anyhow::Result<()> {
     let cfg = Arc::new(load_config(&a.config)?);
-    let r = ReferenceMotion::load(&a.reference)?;
+    let r = ReferenceMotion::load_checked(&a.reference, &cfg)?;
     if !a.kinematic {
         return open_loop(&a, &r, cfg);
     }
@@ -411,7 +414,8 @@ fn plot_err(e: impl std::fmt::Display) -> anyhow::Error {
 fn plot(a: &PlotArgs) -> anyhow::Result<()> {
     crate::args::refuse_overwrite(("--out", &a.out), &[("--ref", &a.reference)])?;
     crate::plot::register_font()?;
-    let r = ReferenceMotion::load(&a.reference)?;
+    let cfg = load_config(&a.config)?;
+    let r = ReferenceMotion::load_checked(&a.reference, &cfg)?;
     let d = r.duration_s();
     // Every 10 ms, and never more than MAX_PLOT_SAMPLES samples (the loader bounds the
     // duration; this bounds the memory of a plot whatever it is).

@@ -136,8 +136,7 @@ pub fn run(cmd: PolicyCommand) -> anyhow::Result<()> {
             let mut c = expected_contract(&cfg, a.rate, &a.clip, a.clip_duration);
             #[cfg(feature = "sim")]
             if let Some(path) = &a.reference {
-                let r = marta_sim::motion::reference::ReferenceMotion::load(path)?;
-                r.check_robot(&cfg)?;
+                let r = marta_sim::motion::reference::ReferenceMotion::load_checked(path, &cfg)?;
                 let q0 = if a.start_pose == "neutral" {
                     cfg.neutral_pose()
                 } else {

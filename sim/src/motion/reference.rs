@@ -603,6 +603,7 @@ impl ReferenceMotion {
                 com: Point3::from(f.com_m),
             });
         }
+        let stated_duration_s = file.duration_s;
         let meta = ReferenceMeta {
             clip_id: file.clip.id,
             source: file.clip.source,
@@ -612,7 +613,17 @@ impl ReferenceMotion {
             robot_config_fnv1a64: file.robot_config_fnv1a64,
             retarget: file.retarget,
         };
-        let mut r = Self::new(meta, frames)?;
+        let mut r = Self::new(meta, frames).map_err(|e| MotionError::format(what, e.to_string()))?;
+        // Written so that NaN fails: the stated duration is the last frame's time.
+        if !((stated_duration_s - r.duration_s()).abs() <= 1e-6) {
+            return Err(MotionError::format(
+                what,
+                format!(
+                    "duration_s {stated_duration_s} s is not the last frame's time {} s",
+                    r.duration_s()
+                ),
+            ));
+        }
         r.set_gains(file.gains)
             .map_err(|e| MotionError::format(what, e.to_string()))?;
         Ok(r)
@@ -621,6 +632,15 @@ impl ReferenceMotion {
     /// Read a JSON file.
     pub fn load(path: &std::path::Path) -> Result<Self, MotionError> {
         Self::from_json(&super::read_text(path)?, &path.display().to_string())
+    }
+
+    /// Read a JSON file and check it against the robot ([`ReferenceMotion::check_robot`]);
+    /// every refusal names the file.
+    pub fn load_checked(path: &std::path::Path, cfg: &RobotConfig) -> Result<Self, MotionError> {
+        let r = Self::load(path)?;
+        r.check_robot(cfg)
+            .map_err(|e| MotionError::format(path.display().to_string(), e.to_string()))?;
+        Ok(r)
     }
 
     /// Write a JSON file.
