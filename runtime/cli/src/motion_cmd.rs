@@ -90,11 +90,11 @@ pub struct RetargetArgs {
     #[arg(long, default_value_t = 1, allow_hyphen_values = true, value_parser = crate::args::int_in(1u8, 2))]
     procedure: u8,
     /// `leg` (Marta's leg length over the human's), `none`, or a factor in [0.1, 10].
-    #[arg(long, default_value = "leg")]
+    #[arg(long, default_value = "leg", allow_hyphen_values = true, value_parser = scale_arg)]
     scale: String,
     /// Pelvis travel along x from the first to the last frame, m, in [-5, 5], or `none`
     /// (thesis 5.3: 0.5).
-    #[arg(long, default_value = "0.5", allow_hyphen_values = true)]
+    #[arg(long, default_value = "0.5", allow_hyphen_values = true, value_parser = travel_arg)]
     pelvis_travel: String,
     /// Mirror a left-footed kick (auto), never, or always (`ik` only: `balanced`
     /// always mirrors a left-footed kick).
@@ -224,12 +224,22 @@ fn load_clip(a: &RetargetArgs) -> anyhow::Result<KeypointClip> {
     })
 }
 
+/// clap's check of `--scale` (a usage error, exit 2, naming the option).
+fn scale_arg(s: &str) -> Result<String, String> {
+    parse_scale(s).map(|_| s.to_string()).map_err(|e| e.to_string())
+}
+
+/// clap's check of `--pelvis-travel`.
+fn travel_arg(s: &str) -> Result<String, String> {
+    parse_travel(s).map(|_| s.to_string()).map_err(|e| e.to_string())
+}
+
 fn parse_scale(s: &str) -> anyhow::Result<Scale> {
     Ok(match s {
         "leg" => Scale::LegLength,
         "none" => Scale::Factor(1.0),
         f => Scale::Factor(
-            crate::args::f64_in(0.1, 10.0)(f).map_err(|e| anyhow::anyhow!("--scale {f}: not leg or none, and {e}"))?,
+            crate::args::f64_in(0.1, 10.0)(f).map_err(|e| anyhow::anyhow!("{f} is not leg or none, and {e}"))?,
         ),
     })
 }
@@ -238,7 +248,7 @@ fn parse_travel(s: &str) -> anyhow::Result<Option<f64>> {
     Ok(match s {
         "none" => None,
         v => Some(
-            crate::args::f64_in(-5.0, 5.0)(v).map_err(|e| anyhow::anyhow!("--pelvis-travel {v}: not none, and {e}"))?,
+            crate::args::f64_in(-5.0, 5.0)(v).map_err(|e| anyhow::anyhow!("{v} is not none, and {e}"))?,
         ),
     })
 }

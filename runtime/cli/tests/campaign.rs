@@ -1605,6 +1605,7 @@ fn fill(w: &World, s: &str) -> OsString {
         .replace("{log}", &w.dir.join("logs/base.log").display().to_string())
         .replace("{obs}", &w.obs.display().to_string())
         .replace("{tmp}", &tmp.display().to_string())
+        .replace("{repo}", &repo().display().to_string())
         .into()
 }
 
