@@ -331,11 +331,12 @@ pub enum ConfigError {
     },
     /// The file is not valid TOML or does not have the expected keys/types
     /// (unknown keys included); the message carries line and column.
-    #[error("{path}: {message}")]
+    #[error("1 problem(s) in {}:\n  - {}:{message}", path.display(), path.display())]
     Parse {
         /// The file.
         path: PathBuf,
-        /// The parser's message, with line and column.
+        /// The parser's message after the file's name: `LINE: message (at line L, column
+        /// C)`, or ` message` when the parser gave no location.
         message: String,
     },
     /// The file parsed, but the robot it describes is inconsistent.
@@ -386,12 +387,28 @@ pub fn load(path: impl AsRef<Path>) -> Result<RobotConfig, ConfigError> {
     load_str(&text, path)
 }
 
+/// The TOML parser's error as one line, `LINE: message (at line L, column C)` after the
+/// file's name, as every config problem is located (the parser's own rendering is a
+/// multi-line snippet of the file).
+fn parse_message(e: &toml::de::Error, text: &str) -> String {
+    let message = e.message().trim().replace('\n', " ");
+    match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+            format!("{line}: {message} (at line {line}, column {column})")
+        }
+        None => format!(" {message}"),
+    }
+}
+
 /// Validate `marta.toml` text; `path` names the file in messages and anchors the
 /// relative URDF path.
 pub fn load_str(text: &str, path: &Path) -> Result<RobotConfig, ConfigError> {
     let raw: RawFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
         path: path.to_path_buf(),
-        message: e.to_string().trim_end().to_string(),
+        message: parse_message(&e, text),
     })?;
     let mut v = Validator {
         file: path.display().to_string(),
@@ -610,6 +627,7 @@ impl Validator<'_> {
         let mut names: HashMap<&str, usize> = HashMap::new();
         let mut ids: HashMap<(usize, u8), &str> = HashMap::new();
         let mut out = Vec::with_capacity(raw.len());
+        let mut voltage_reported: Vec<(usize, ServoModel)> = Vec::new();
         for (k, j) in raw.iter().enumerate() {
             // The k-th [[joints]] table (a duplicate name is located at its own table).
             let line = self.table_line("[[joints]]", k);
@@ -789,7 +807,9 @@ impl Validator<'_> {
             }
             let motor = bus_cfg.and_then(|b| {
                 let m = j.servo.motor_at(b.supply_voltage_v);
-                if m.is_none() {
+                // Said once per bus and servo model, not once per joint on it.
+                if m.is_none() && !voltage_reported.contains(&(bus, j.servo)) {
+                    voltage_reported.push((bus, j.servo));
                     let (lo, hi) = j.servo.voltage_range_v();
                     self.push(
                         self.line_of(&format!("name = \"{}\"", b.name)),
@@ -839,7 +859,9 @@ impl Validator<'_> {
                 key_at(self, "rate_hz"),
                 format!("imu.rate_hz: {} is outside the UM7's 1..=255 Hz", raw.rate_hz),
             );
-        } else if u64::from(raw.rate_hz) * u64::from(UM7_SAMPLE_BYTES * UART_BITS_PER_BYTE) > u64::from(raw.baud) {
+        } else if raw.baud > 0
+            && u64::from(raw.rate_hz) * u64::from(UM7_SAMPLE_BYTES * UART_BITS_PER_BYTE) > u64::from(raw.baud)
+        {
             let bits = UM7_SAMPLE_BYTES * UART_BITS_PER_BYTE;
             self.push(
                 key_at(self, "rate_hz"),

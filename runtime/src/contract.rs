@@ -518,15 +518,28 @@ impl Contract {
                 .map(|x| number(keys::START_POSE, x))
                 .collect::<Result<Vec<_>, _>>()?
         };
+        let joint_order: Vec<String> = need(keys::JOINT_ORDER)?.split(',').map(str::to_string).collect();
         let limits = need(keys::JOINT_LIMITS)?
             .split(',')
             .filter(|s| !s.is_empty())
-            .map(|pair| {
+            .enumerate()
+            .map(|(k, pair)| {
                 let mut it = pair.split(':');
-                match (it.next(), it.next(), it.next()) {
-                    (Some(a), Some(b), None) => Ok([finite(keys::JOINT_LIMITS, a)?, finite(keys::JOINT_LIMITS, b)?]),
+                let r = match (it.next(), it.next(), it.next()) {
+                    (Some(a), Some(b), None) => {
+                        finite(keys::JOINT_LIMITS, a).and_then(|a| finite(keys::JOINT_LIMITS, b).map(|b| [a, b]))
+                    }
                     _ => Err(invalid(keys::JOINT_LIMITS, pair, "not a min:max pair")),
-                }
+                };
+                // Say whose limits they are (the k-th joint of the file's joint order).
+                r.map_err(|e| match (e, joint_order.get(k)) {
+                    (ContractError::Invalid { key, value, why }, Some(joint)) => ContractError::Invalid {
+                        key,
+                        value,
+                        why: format!("{why} (the limits of joint {joint})"),
+                    },
+                    (e, _) => e,
+                })
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Contract {
@@ -536,7 +549,7 @@ impl Contract {
                 .map_err(|_| invalid(keys::ACTION_SIZE, &action_size.to_string(), "too large"))?,
             action_mapping: need(keys::ACTION_MAPPING)?,
             control_period_s,
-            joint_order: need(keys::JOINT_ORDER)?.split(',').map(str::to_string).collect(),
+            joint_order,
             joint_limits_rad: limits,
             robot_hash: need(keys::ROBOT_HASH)?,
             reference_clip: get(keys::REFERENCE_CLIP).unwrap_or_default(),
@@ -917,6 +930,7 @@ mod tests {
         let nan = pairs.join(",");
         let msg = refusal(keys::JOINT_LIMITS, &nan);
         assert!(msg.contains("is refused: not a finite number"), "{msg}");
+        assert!(msg.contains("joint LeftKneePitch"), "{msg}");
         // Absent clip duration: no clip.
         assert_eq!(parsed_with(keys::CLIP_DURATION, None).unwrap().clip_duration_s, 0.0);
     }

@@ -247,9 +247,7 @@ fn parse_scale(s: &str) -> anyhow::Result<Scale> {
 fn parse_travel(s: &str) -> anyhow::Result<Option<f64>> {
     Ok(match s {
         "none" => None,
-        v => Some(
-            crate::args::f64_in(-5.0, 5.0)(v).map_err(|e| anyhow::anyhow!("{v} is not none, and {e}"))?,
-        ),
+        v => Some(crate::args::f64_in(-5.0, 5.0)(v).map_err(|e| anyhow::anyhow!("{v} is not none, and {e}"))?),
     })
 }
 

@@ -100,7 +100,10 @@ fn a_bad_rate_is_refused_by_check_and_run_with_the_same_line() {
         let (a, b) = (error_line("check", &check), error_line("run", &run));
         // Refused by the shared argument parser, before any file is read (the loader's own
         // rate check, `check_rate_hz`, stays behind it for rates from a file).
-        assert!(a.contains("'--rate <RATE>'") && a.contains("[1, 1000]"), "--rate {rate}: {a}");
+        assert!(
+            a.contains("'--rate <RATE>'") && a.contains("[1, 1000]"),
+            "--rate {rate}: {a}"
+        );
         assert_eq!(a, b, "--rate {rate}");
     }
 }

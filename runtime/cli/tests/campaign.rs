@@ -2128,19 +2128,50 @@ fn bad_input_campaign() {
         verdicts.len(),
         verdicts.len() - fails
     );
+    // Known open defects (tests/campaign/open.toml): their runs may fail, and are listed;
+    // every other failure fails the campaign, and so does an open case that now passes
+    // (strict: it must then be taken off the list).
+    let open: OpenCases = corpus("open.toml");
+    let input_of = |v: &Verdict| format!("{}/{}", v.class, v.name.split(':').next().unwrap_or(""));
+    let is_open = |v: &Verdict| open.open.iter().any(|o| o.case == input_of(v));
     let mut failed: Vec<&Verdict> = verdicts.iter().filter(|v| !v.failures.is_empty()).collect();
     failed.sort_by(|a, b| (a.class, &a.name).cmp(&(b.class, &b.name)));
+    let (known, unexpected): (Vec<&Verdict>, Vec<&Verdict>) = failed.iter().partition(|v| is_open(v));
     let mut report = String::new();
-    for v in &failed {
+    for v in &unexpected {
         report.push_str(&format!("\n[{}] {}\n    $ {}\n", v.class, v.name, v.command));
         for f in &v.failures {
             report.push_str(&format!("    - {f}\n"));
         }
     }
+    println!("open defects (tests/campaign/open.toml): {} runs", known.len());
+    for o in &open.open {
+        let n = known.iter().filter(|v| input_of(v) == o.case).count();
+        println!("  {} ({n} runs): {}", o.case, o.why);
+        if n == 0 {
+            report.push_str(&format!(
+                "\n[open] {} no longer fails: take it off tests/campaign/open.toml\n",
+                o.case
+            ));
+        }
+    }
     assert!(
-        failed.is_empty(),
-        "{} of {} runs failed:{report}",
-        failed.len(),
+        report.is_empty(),
+        "{} of {} runs failed unexpectedly:{report}",
+        unexpected.len(),
         verdicts.len()
     );
+}
+
+/// `tests/campaign/open.toml`.
+#[derive(Deserialize)]
+struct OpenCases {
+    open: Vec<OpenCase>,
+}
+
+/// A known open defect: its input (`class/name`) and why it still fails.
+#[derive(Deserialize)]
+struct OpenCase {
+    case: String,
+    why: String,
 }

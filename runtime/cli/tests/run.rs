@@ -222,7 +222,10 @@ fn a_dry_run_in_the_simulator_hangs_from_the_pelvis() {
 fn bad_repeat_and_stand_are_refused() {
     for (args, what) in [
         (vec!["--repeat", "0"], "'--repeat <REPEAT>': 0 is outside [1, 100]"),
-        (vec!["--stand-s", "nan"], "'--stand-s <STAND_S>': NaN is not a number in [0, 600]"),
+        (
+            vec!["--stand-s", "nan"],
+            "'--stand-s <STAND_S>': NaN is not a number in [0, 600]",
+        ),
         (vec!["--recover=-1"], "'--recover <RECOVER>': -1 is outside [0, 30]"),
     ] {
         let out = marta()
