@@ -614,8 +614,9 @@ impl ReferenceMotion {
             retarget: file.retarget,
         };
         let mut r = Self::new(meta, frames).map_err(|e| MotionError::format(what, e.to_string()))?;
-        // Written so that NaN fails: the stated duration is the last frame's time.
-        if !((stated_duration_s - r.duration_s()).abs() <= 1e-6) {
+        // The stated duration is the last frame's time (NaN fails: it is never close).
+        let close = (stated_duration_s - r.duration_s()).abs() <= 1e-6;
+        if !close {
             return Err(MotionError::format(
                 what,
                 format!(
