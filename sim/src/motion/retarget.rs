@@ -114,22 +114,6 @@ pub fn kicking_foot(clip: &KeypointClip) -> (bool, usize) {
     }
 }
 
-fn leg_length(clip: &KeypointClip) -> f64 {
-    let mut per_frame: Vec<f64> = (0..clip.len())
-        .map(|f| {
-            let p = |k: Keypoint| clip.point(f, k);
-            let side = |hip, knee, ankle| (p(hip) - p(knee)).norm() + (p(knee) - p(ankle)).norm();
-            let mid_hip = Point3::from((p(Keypoint::LeftHip).coords + p(Keypoint::RightHip).coords) * 0.5);
-            let drop = (p(Keypoint::Pelvis) - mid_hip).norm();
-            drop + 0.5
-                * (side(Keypoint::LeftHip, Keypoint::LeftKnee, Keypoint::LeftAnkle)
-                    + side(Keypoint::RightHip, Keypoint::RightKnee, Keypoint::RightAnkle))
-        })
-        .collect();
-    per_frame.sort_by(f64::total_cmp);
-    per_frame[per_frame.len() / 2]
-}
-
 /// Retarget a clip to Marta: Procedure-2 positions and Procedure-1 angles (module doc).
 pub fn retarget(
     clip: &KeypointClip,
@@ -180,7 +164,7 @@ pub fn retarget(
     c.transform(&(turn * to_origin));
 
     // 3. Scale (about the origin: the pelvis is over it at frame 0).
-    let human_leg = leg_length(&c);
+    let human_leg = super::events::leg_length(&c);
     let zero = ik
         .marta_points()
         .at_pose(model, &Isometry3::identity(), &[0.0; JOINT_COUNT]);
