@@ -352,3 +352,13 @@ fn open_loop_replay_is_seeded_and_sees_the_deepmimic_reference_fall() {
         assert!(e.tilted_at_s.is_some() && e.ball_travel_m > 0.1, "{e:?}");
     }
 }
+
+/// The committed balanced reference is one this robot accepts: it carries the contract's
+/// robot hash (the balanced retarget once wrote the whole-file fingerprint, which
+/// `check_robot` refuses).
+#[test]
+fn the_committed_video_reference_fits_the_robot() {
+    let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/motion/6_freekick_ref.json");
+    marta_sim::motion::reference::ReferenceMotion::load_checked(&path, &cfg).unwrap();
+}

@@ -932,7 +932,7 @@ pub fn retarget_balanced(
         procedure: opts.procedure,
         joint_names: cfg.joint_names().map(str::to_string).collect(),
         measured: c.measured,
-        robot_config_fnv1a64: format!("{:016x}", cfg.fingerprint()),
+        robot_config_fnv1a64: marta_runtime::contract::robot_hash(cfg),
         retarget: info,
     };
     let gains = kick_gains(cfg, relax_s);
