@@ -53,6 +53,7 @@
 use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
 use marta_runtime::gains::{configured_p_gains, GainPhase, GainProfile, MAX_P_GAIN};
+use marta_runtime::safety::min_jerk;
 use nalgebra::{DMatrix, DVector, Isometry3, Point3, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -586,11 +587,6 @@ fn limit_tilt(v: &Vector3<f64>, max: f64) -> Vector3<f64> {
     let h = v.xy();
     let h = if h.norm() > 1e-9 { h / h.norm() } else { Vector2::x() };
     Vector3::new(h.x * max.sin(), h.y * max.sin(), max.cos())
-}
-
-fn min_jerk(s: f64) -> f64 {
-    let s = s.clamp(0.0, 1.0);
-    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
 fn unit(v: Vector3<f64>) -> Vector3<f64> {

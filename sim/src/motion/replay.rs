@@ -11,6 +11,7 @@
 use std::sync::Arc;
 
 use marta_config::config::RobotConfig;
+use marta_runtime::safety::min_jerk;
 use serde::Serialize;
 
 use super::keypoints::{Keypoint, MartaPoints};
@@ -203,11 +204,6 @@ pub struct OpenLoopReport {
     pub episode_s: f64,
     /// Per episode.
     pub per_episode: Vec<OpenLoopEpisode>,
-}
-
-fn min_jerk(s: f64) -> f64 {
-    let s = s.clamp(0.0, 1.0);
-    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
 /// One open-loop episode: the reference's joint angles as servo targets at
