@@ -706,6 +706,37 @@ impl SimRobot {
             .reduce(f64::min)
     }
 
+    /// The pairs of links, one of each leg, whose colliders push on each other (a contact
+    /// the last step's solver applied an impulse to), as `(left leg link, right leg
+    /// link)`: the swing leg striking the support leg.
+    pub fn leg_contacts(&self) -> Vec<(usize, usize)> {
+        let link_of = |c: ColliderHandle| -> Option<usize> {
+            let parent = self.world.colliders.get(c)?.parent()?;
+            self.bodies.iter().position(|&b| b == parent)
+        };
+        let mut out = Vec::new();
+        for pair in self.world.narrow_phase.contact_pairs() {
+            // Pushing: the solver applied an impulse (speculative contacts within the
+            // prediction distance have none).
+            if !pair.has_any_active_contact() || pair.total_impulse_magnitude() <= 0.0 {
+                continue;
+            }
+            let (Some(a), Some(b)) = (link_of(pair.collider1), link_of(pair.collider2)) else {
+                continue;
+            };
+            let ga = self.model.links[a].group;
+            let gb = self.model.links[b].group;
+            match (ga, gb) {
+                (BodyGroup::LeftLeg, BodyGroup::RightLeg) => out.push((a, b)),
+                (BodyGroup::RightLeg, BodyGroup::LeftLeg) => out.push((b, a)),
+                _ => {}
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
     /// Change [`SimConfig::ball_offset_m`] (where the ball starts) for the next reset.
     pub fn set_ball_offset(&mut self, offset_m: [f64; 3]) {
         self.sim.ball_offset_m = offset_m;

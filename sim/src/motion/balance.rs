@@ -96,6 +96,11 @@ pub const RETIME_WINDOW_S: f64 = 0.1;
 /// (measured open-loop: the support knee at stall bends and the robot falls forward and
 /// outward over the support foot within 0.5 s of lift-off).
 pub const TORQUE_FRACTION: f64 = 0.5;
+/// Largest joint step between two solved swing frames, rad (5 degrees): a larger step
+/// is solved in sub-steps (at most [`MAX_SUBSTEPS`]), the human's points interpolated.
+pub const MAX_STEP_RAD: f64 = 0.0873;
+/// Most sub-steps one swing interval is solved in.
+pub const MAX_SUBSTEPS: usize = 12;
 /// Frame period of the inserted (shift) phases, s.
 pub const SHIFT_DT_S: f64 = 0.02;
 /// Smallest distance between a swing-leg capsule and a support-leg capsule, m.
@@ -444,6 +449,10 @@ struct Targets {
     double: bool,
     /// Kicking ankle and toe targets, world (single support).
     kick: Option<(Point3<f64>, Point3<f64>)>,
+    /// The kicking foot's sole points on their stance positions raised by this offset, and
+    /// the weight (single support, near the ground: the foot's whole pose, flat, not only
+    /// its ankle and toe, so that it lands as it will stand).
+    kick_sole: Option<(Vector3<f64>, f64)>,
     /// Weight of the toe target (heavier at the kick instant).
     toe_weight: f64,
     /// The kicking foot's pads stay this high above the ground (single support), m.
@@ -500,6 +509,12 @@ impl Rig {
             ] {
                 let d = kp[k.index()] - target;
                 out.extend(d.iter().map(|v| w * v));
+            }
+            if let Some((up, w)) = t.kick_sole {
+                for (l, p) in &self.sole[1] {
+                    let d = poses[*l] * p - (self.stance[*l] * p + up);
+                    out.extend(d.iter().map(|v| w * v));
+                }
             }
             // The swing foot's lateral axis level (the ankle roll is free otherwise).
             out.push(W_LEVEL * (poses[self.feet[1]].rotation * Vector3::y()).z);
@@ -810,19 +825,18 @@ pub fn retarget_balanced(
     ];
     let (t_lift, t_kick, t_land) = (c.times_s[lift], c.times_s[kick], c.times_s[land]);
     // Offsets of the ankle (0) and the toe (1).
-    let blend = |f: usize, i: usize| -> Vector3<f64> {
+    let blend = |t: f64, i: usize| -> Vector3<f64> {
         let s = if t_land > t_lift {
-            (c.times_s[f] - t_lift) / (t_land - t_lift)
+            (t - t_lift) / (t_land - t_lift)
         } else {
             0.0
         };
         off_lift[i] * (1.0 - s) + off_land[i] * s
     };
     // Strike offset: the ball clear of both standing feet.
-    let raw_toe = place(kick)[Keypoint::RightToe.index()] + blend(kick, 1);
+    let raw_toe = place(kick)[Keypoint::RightToe.index()] + blend(t_kick, 1);
     let strike = strike_offset(&rig, &raw_toe);
-    let bump = |f: usize| -> f64 {
-        let t = c.times_s[f];
+    let bump = |t: f64| -> f64 {
         if t <= t_kick {
             if t_kick > t_lift {
                 min_jerk((t - t_lift) / (t_kick - t_lift))
@@ -865,6 +879,7 @@ pub fn retarget_balanced(
     let dbl = |com: Vector2<f64>, prev: [f64; NV]| Targets {
         double: true,
         kick: None,
+        kick_sole: None,
         toe_weight: 0.0,
         floor: 0.0,
         kick_weight: 0.0,
@@ -888,11 +903,19 @@ pub fn retarget_balanced(
         x = rig.solve(&dbl(com, x), &x);
         out.push(rig.frame(k as f64 * SHIFT_DT_S, x, None, true, 0));
     }
-    // The swing's targets for a source frame.
-    let swing_targets = |f: usize, prev: [f64; NV]| -> (Targets, KeypointFrame) {
-        let placed = place(f);
-        let ankle = placed[Keypoint::RightAnkle.index()] + blend(f, 0) + strike * bump(f);
-        let toe = placed[Keypoint::RightToe.index()] + blend(f, 1) + strike * bump(f);
+    // The swing's targets at source frame f (u = 1) or between frames f - 1 (u = 0) and
+    // f (the sub-steps of a fast moment, see MAX_STEP_RAD): the human's placed points,
+    // time and yaw interpolated.
+    let swing_targets = |f: usize, u: f64, prev: [f64; NV]| -> (Targets, KeypointFrame) {
+        let f0 = if u < 1.0 { f.saturating_sub(1) } else { f };
+        let (p0, p1) = (place(f0), place(f));
+        let placed: KeypointFrame = std::array::from_fn(|i| p0[i] + (p1[i] - p0[i]) * u);
+        let t = c.times_s[f0] + (c.times_s[f] - c.times_s[f0]) * u;
+        let (y0, y1) = (human_yaw(f0), human_yaw(f));
+        let dy = (y1 - y0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        let yaw = y0 + dy * u;
+        let ankle = placed[Keypoint::RightAnkle.index()] + blend(t, 0) + strike * bump(t);
+        let toe = placed[Keypoint::RightToe.index()] + blend(t, 1) + strike * bump(t);
         let mut dirs = human_dirs(&placed, &TORSO_DIRS, W_TORSO);
         for d in dirs.iter_mut() {
             d.2 = limit_tilt(&d.2, TORSO_MAX_TILT_RAD);
@@ -905,7 +928,8 @@ pub fn retarget_balanced(
         let t = Targets {
             double: false,
             kick: Some((ankle, toe)),
-            toe_weight: if f == kick { W_STRIKE } else { W_TOE },
+            kick_sole: None,
+            toe_weight: if f == kick && u >= 1.0 { W_STRIKE } else { W_TOE },
             floor: SWING_FLOOR_M,
             kick_weight: W_KICK,
             clear_m: LEG_CLEARANCE_M,
@@ -913,7 +937,7 @@ pub fn retarget_balanced(
             com_weight: W_COM_SINGLE,
             rect: sup,
             dirs,
-            yaw: human_yaw(f).clamp(-PELVIS_MAX_YAW_RAD, PELVIS_MAX_YAW_RAD),
+            yaw: yaw.clamp(-PELVIS_MAX_YAW_RAD, PELVIS_MAX_YAW_RAD),
             clearance: true,
             prev,
         };
@@ -935,9 +959,15 @@ pub fn retarget_balanced(
         Targets {
             double: false,
             kick: Some((a0 + (a1 - a0) * over, t0 + (t1 - t0) * over)),
-            toe_weight: W_HANDOVER,
+            // Near the ground the whole foot (flat, on its stance place raised), fading
+            // out as it moves to the swing's pose: it lifts and lands as it stands.
+            kick_sole: Some((up * rise, W_HANDOVER * (1.0 - over))),
+            // The foot's targets held firmly while it rises, then handed over to the
+            // swing's weights: at the end the targets are the swing frame's exactly, so
+            // the solution does not jump between the phases.
+            toe_weight: W_HANDOVER + (toward.toe_weight - W_HANDOVER) * over,
             floor: SWING_FLOOR_M * rise,
-            kick_weight: W_HANDOVER,
+            kick_weight: W_HANDOVER + (toward.kick_weight - W_HANDOVER) * over,
             // Never closer than standing; LEG_CLEARANCE_M by the swing's first pose.
             clear_m: stance_clear + (LEG_CLEARANCE_M - stance_clear) * over,
             com: sup_target,
@@ -950,7 +980,7 @@ pub fn retarget_balanced(
         }
     };
     let n_hand = frames_of(HANDOVER_S);
-    let (first, _) = swing_targets(lift, x);
+    let (first, _) = swing_targets(lift, 1.0, x);
     let t0 = out.last().map_or(0.0, |o| o.t);
     for k in 1..=n_hand {
         let t = handover(&first, k as f64 / n_hand as f64, x);
@@ -960,14 +990,40 @@ pub fn retarget_balanced(
     // Swing.
     let t0 = out.last().map_or(0.0, |o| o.t) + SHIFT_DT_S - c.times_s[lift];
     for f in lift..=land {
-        let (t, pts) = swing_targets(f, x);
-        x = rig.solve(&t, &x);
+        let (t, _) = swing_targets(f, 1.0, x);
+        let x1 = rig.solve(&t, &x);
+        // A fast moment of the human's (or a pose estimate's jump) moves some joint far
+        // between two frames; played as a straight line in joint space, the poses in
+        // between were never balanced. Solve it in sub-steps instead, the human's points
+        // interpolated, each from the last.
+        let step = (0..JOINT_COUNT).map(|j| (x1[j] - x[j]).abs()).fold(0.0, f64::max);
+        let n = if f > lift {
+            ((step / MAX_STEP_RAD).ceil() as usize).clamp(1, MAX_SUBSTEPS)
+        } else {
+            1
+        };
+        if n > 1 {
+            for k in 1..n {
+                let u = k as f64 / n as f64;
+                let (tk, pts) = swing_targets(f, u, x);
+                x = rig.solve(&tk, &x);
+                let ts = c.times_s[f - 1] + (c.times_s[f] - c.times_s[f - 1]) * u;
+                let mut fr = rig.frame(t0 + ts, x, None, false, 1);
+                fr.pts = pts;
+                out.push(fr);
+            }
+            let (t, _) = swing_targets(f, 1.0, x);
+            x = rig.solve(&t, &x);
+        } else {
+            x = x1;
+        }
+        let (_, pts) = swing_targets(f, 1.0, x);
         let mut fr = rig.frame(t0 + c.times_s[f], x, None, false, 1);
         fr.pts = pts;
         fr.source = Some(f);
         out.push(fr);
     }
-    let (last, _) = swing_targets(land, x);
+    let (last, _) = swing_targets(land, 1.0, x);
     let t0 = out.last().map_or(0.0, |o| o.t);
     for k in 1..=n_hand {
         let t = handover(&last, 1.0 - k as f64 / n_hand as f64, x);

@@ -17,6 +17,7 @@
 //! * [`ik`]: Procedure-1, human key points to Marta's joint angles.
 //! * [`reference`]: [`ReferenceMotion`], interpolation, looping, JSON.
 //! * [`replay`]: kinematic replay of a reference on [`crate::SimRobot`].
+//! * [`zmp`]: the zero-moment point of a motion (its dynamic balance).
 //!
 //! Frames: world z up, x forward (the player-ball line after retargeting), y left; SI
 //! units, radians. Joint angles are in THE joint order of `marta.toml`.
@@ -31,6 +32,7 @@ pub mod reference;
 pub mod replay;
 pub mod retarget;
 pub mod soccerkicks;
+pub mod zmp;
 
 pub use keypoints::{Keypoint, KeypointClip, KEYPOINT_COUNT};
 pub use reference::{ReferenceMotion, ReferenceSample};

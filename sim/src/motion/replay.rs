@@ -445,10 +445,25 @@ pub fn trace_episode(
         let fx = foot0.rotation * nalgebra::Vector3::x();
         fx.y.atan2(fx.x)
     };
+    // The reference's own ZMP as the replay plays it (sampled at its control period).
+    let d = r.duration_s();
+    let grid: Vec<super::zmp::MotionFrame> = (0..=((d / OPEN_LOOP_PERIOD_S).floor() as usize))
+        .map(|i| {
+            let t = (i as f64 * OPEN_LOOP_PERIOD_S).min(d - 1e-9);
+            let s = r.sample(t);
+            (t, s.root, s.q)
+        })
+        .collect();
+    let ref_zmp = super::zmp::zmp_track(&model, &grid).zmp;
     let mut k = 0;
     let mut lines: Vec<String> = Vec::new();
+    // Leg-to-leg contacts seen since the last traced line (link names).
+    let mut touching: std::collections::BTreeSet<String> = std::collections::BTreeSet::new();
     open_loop_episode_with(r, cfg, &model, &probe, 0, seed, &mut |robot, clip_t| {
         let t = robot.time_s();
+        for (a, b) in robot.leg_contacts() {
+            touching.insert(format!("{}-{}", model.links[a].name, model.links[b].name));
+        }
         let near_lift = clip_t.is_some_and(|c| c >= phase_ends[0] - 0.2 && c <= phase_ends[0] + 1.0);
         if k % 5 == 0 {
             let c = robot.com();
@@ -477,17 +492,27 @@ pub fn trace_episode(
                 (fx.y.atan2(fx.x) - foot0_yaw).to_degrees()
             );
             lines.push(format!(
-                "t {t:.2} clip {} com ({:.3} {:.3}) ref {} tilt {:.1} ref {ref_tilt} support foot roll {:+.1} pitch {:+.1} {slip} right foot z {:.3}",
+                "t {t:.2} clip {} com ({:.3} {:.3}) ref {} zmp {} tilt {:.1} ref {ref_tilt} support foot roll {:+.1} pitch {:+.1} {slip} right foot z {:.3}{}",
                 clip_t.map_or("-".into(), |c| format!("{c:.2}")),
                 c.x,
                 c.y,
                 smp.as_ref()
                     .map_or("-".into(), |s| format!("({:.3} {:.3})", s.com.x, s.com.y)),
+                clip_t.map_or("-".into(), |ct| {
+                    let z = ref_zmp[((ct / OPEN_LOOP_PERIOD_S).round() as usize).min(ref_zmp.len() - 1)];
+                    format!("({:.3} {:.3})", z.x, z.y)
+                }),
                 s.tilt_rad.to_degrees(),
                 (-fz.y).atan2(fz.z).to_degrees(),
                 fz.x.atan2(fz.z).to_degrees(),
                 rz,
+                if touching.is_empty() {
+                    String::new()
+                } else {
+                    format!(" legs touch: {}", touching.iter().cloned().collect::<Vec<_>>().join(" "))
+                },
             ));
+            touching.clear();
         }
         if (k % 25 == 0 || (near_lift && k % 5 == 0)) && clip_t.is_some() {
             let ct = clip_t.unwrap_or(0.0);
