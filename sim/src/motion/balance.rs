@@ -143,6 +143,8 @@ const W_STRIKE: f64 = 200.0;
 const W_LEVEL: f64 = 2.0;
 const W_ARM: f64 = 0.2;
 const W_POSTURE: f64 = 0.05;
+/// The pull to the neutral pose at the end of the shift back.
+const W_NEUTRAL: f64 = 50.0;
 const W_TOES: f64 = 5.0;
 const LM_ITERATIONS: usize = 100;
 const NV: usize = JOINT_COUNT + 6;
@@ -471,6 +473,8 @@ struct Targets {
     yaw: f64,
     clearance: bool,
     prev: [f64; NV],
+    /// Weight of the pull to the neutral pose (per rad).
+    posture: f64,
 }
 
 const TORSO_DIRS: [(Keypoint, Keypoint); 1] = [(Keypoint::Pelvis, Keypoint::Neck)];
@@ -567,7 +571,7 @@ impl Rig {
         out.push(W_YAW * dy);
         // Smoothness, posture, toes flat.
         out.extend(x.iter().zip(&t.prev).map(|(a, b)| W_SMOOTH * (a - b)));
-        out.extend(x.iter().zip(&self.neutral).map(|(a, b)| W_POSTURE * (a - b)));
+        out.extend(x.iter().zip(&self.neutral).map(|(a, b)| t.posture * (a - b)));
         for &toe in &self.toes {
             let j = self.model.links[toe].parent_joint.map(|i| self.model.joints[i].order);
             if let Some(j) = j {
@@ -638,6 +642,64 @@ impl Rig {
             }
         }
         x
+    }
+}
+
+impl Rig {
+    /// Solve one interval of a phase whose targets `at(u, prev)` move with `u` from the
+    /// state `x` (u = 0) to u = 1: in one step, or, where that moves some joint by more
+    /// than [`MAX_STEP_RAD`] (a fast moment of the human's, a pose estimate's jump, a
+    /// constraint taking over), in up to [`MAX_SUBSTEPS`] sub-steps of `u`, each solved
+    /// from the last, where that spreads the step (no sub-step over half of it). Played as
+    /// a straight line in joint space, the poses inside a big step were never balanced;
+    /// the sub-steps' are. Returns each step's `u`, its end as a fraction of the interval's
+    /// time, and its state.
+    fn solve_interval(&self, at: &dyn Fn(f64, [f64; NV]) -> Targets, x: &[f64; NV]) -> Vec<(f64, f64, [f64; NV])> {
+        let x1 = self.solve(&at(1.0, *x), x);
+        let step = (0..JOINT_COUNT).map(|j| (x1[j] - x[j]).abs()).fold(0.0, f64::max);
+        let n = ((step / MAX_STEP_RAD).ceil() as usize).clamp(1, MAX_SUBSTEPS);
+        if n == 1 {
+            return vec![(1.0, 1.0, x1)];
+        }
+        let mut xk = *x;
+        let mut largest = 0.0_f64;
+        let steps: Vec<(f64, [f64; NV])> = (1..=n)
+            .map(|k| {
+                let u = k as f64 / n as f64;
+                let xn = self.solve(&at(u, xk), &xk);
+                largest = largest.max((0..JOINT_COUNT).map(|j| (xn[j] - xk[j]).abs()).fold(0.0, f64::max));
+                xk = xn;
+                (u, xk)
+            })
+            .collect();
+        // A jump the sub-steps do not spread (the solution switches branch at one u) is
+        // no smoother in a shorter slot: keep the one step.
+        if largest > 0.5 * step {
+            return vec![(1.0, 1.0, x1)];
+        }
+        // Each sub-step gets the interval's time in proportion to its largest joint
+        // step, so that the joints move at an even pace through it (what the time
+        // scaling then slows is the interval's motion, not an artefact of the split).
+        let mut prev = *x;
+        let lens: Vec<f64> = steps
+            .iter()
+            .map(|(_, xs)| {
+                let l = (0..JOINT_COUNT).map(|j| (xs[j] - prev[j]).abs()).fold(0.0, f64::max);
+                prev = *xs;
+                l
+            })
+            .collect();
+        let total: f64 = lens.iter().sum();
+        let mut acc = 0.0;
+        steps
+            .into_iter()
+            .zip(lens)
+            .map(|((u, xs), l)| {
+                acc += l;
+                let tu = if total > 0.0 { acc / total } else { u };
+                (u, tu, xs)
+            })
+            .collect()
     }
 }
 
@@ -891,6 +953,7 @@ pub fn retarget_balanced(
         yaw: 0.0,
         clearance: false,
         prev,
+        posture: W_POSTURE,
     };
     let frames_of = |s: f64| ((s / SHIFT_DT_S).round() as usize).max(1);
     // Shift-in: the CoM on a min-jerk path from the stance to the support pads' target,
@@ -940,6 +1003,7 @@ pub fn retarget_balanced(
             yaw: yaw.clamp(-PELVIS_MAX_YAW_RAD, PELVIS_MAX_YAW_RAD),
             clearance: true,
             prev,
+            posture: W_POSTURE,
         };
         (t, pts)
     };
@@ -977,66 +1041,78 @@ pub fn retarget_balanced(
             yaw: toward.yaw * over,
             clearance: true,
             prev,
+            posture: W_POSTURE,
         }
     };
     let n_hand = frames_of(HANDOVER_S);
     let (first, _) = swing_targets(lift, 1.0, x);
+    // Frame indices of the handovers' ends (sub-steps add frames) and of the start of the
+    // set-down's straight descent.
     let t0 = out.last().map_or(0.0, |o| o.t);
     for k in 1..=n_hand {
-        let t = handover(&first, k as f64 / n_hand as f64, x);
-        x = rig.solve(&t, &x);
-        out.push(rig.frame(t0 + k as f64 * SHIFT_DT_S, x, t.kick, false, 1));
+        let s_of = |u: f64| (k as f64 - 1.0 + u) / n_hand as f64;
+        for (u, tu, xs) in rig.solve_interval(&|u, prev| handover(&first, s_of(u), prev), &x) {
+            x = xs;
+            let kick_pts = handover(&first, s_of(u), x).kick;
+            out.push(rig.frame(t0 + (k as f64 - 1.0 + tu) * SHIFT_DT_S, x, kick_pts, false, 1));
+        }
     }
+    let lift_end = out.len() - 1;
     // Swing.
     let t0 = out.last().map_or(0.0, |o| o.t) + SHIFT_DT_S - c.times_s[lift];
     for f in lift..=land {
-        let (t, _) = swing_targets(f, 1.0, x);
-        let x1 = rig.solve(&t, &x);
-        // A fast moment of the human's (or a pose estimate's jump) moves some joint far
-        // between two frames; played as a straight line in joint space, the poses in
-        // between were never balanced. Solve it in sub-steps instead, the human's points
-        // interpolated, each from the last.
-        let step = (0..JOINT_COUNT).map(|j| (x1[j] - x[j]).abs()).fold(0.0, f64::max);
-        let n = if f > lift {
-            ((step / MAX_STEP_RAD).ceil() as usize).clamp(1, MAX_SUBSTEPS)
+        // The first swing frame continues the lift-off's last: no interval to split.
+        let steps = if f > lift {
+            rig.solve_interval(&|u, prev| swing_targets(f, u, prev).0, &x)
         } else {
-            1
+            vec![(1.0, 1.0, rig.solve(&swing_targets(f, 1.0, x).0, &x))]
         };
-        if n > 1 {
-            for k in 1..n {
-                let u = k as f64 / n as f64;
-                let (tk, pts) = swing_targets(f, u, x);
-                x = rig.solve(&tk, &x);
-                let ts = c.times_s[f - 1] + (c.times_s[f] - c.times_s[f - 1]) * u;
-                let mut fr = rig.frame(t0 + ts, x, None, false, 1);
-                fr.pts = pts;
-                out.push(fr);
-            }
-            let (t, _) = swing_targets(f, 1.0, x);
-            x = rig.solve(&t, &x);
-        } else {
-            x = x1;
+        for (u, tu, xs) in steps {
+            x = xs;
+            let ts = if f > lift {
+                c.times_s[f - 1] + (c.times_s[f] - c.times_s[f - 1]) * tu
+            } else {
+                c.times_s[f]
+            };
+            let mut fr = rig.frame(t0 + ts, x, None, false, 1);
+            fr.pts = swing_targets(f, u, x).1;
+            fr.source = (u >= 1.0).then_some(f);
+            out.push(fr);
         }
-        let (_, pts) = swing_targets(f, 1.0, x);
-        let mut fr = rig.frame(t0 + c.times_s[f], x, None, false, 1);
-        fr.pts = pts;
-        fr.source = Some(f);
-        out.push(fr);
     }
     let (last, _) = swing_targets(land, 1.0, x);
     let t0 = out.last().map_or(0.0, |o| o.t);
+    let down_start = out.len() - 1;
+    let mut descent_start = down_start;
     for k in 1..=n_hand {
-        let t = handover(&last, 1.0 - k as f64 / n_hand as f64, x);
-        x = rig.solve(&t, &x);
-        out.push(rig.frame(t0 + k as f64 * SHIFT_DT_S, x, t.kick, false, 1));
+        if k == n_hand / 2 + 1 {
+            descent_start = out.len() - 1;
+        }
+        let s_of = |u: f64| 1.0 - (k as f64 - 1.0 + u) / n_hand as f64;
+        for (u, tu, xs) in rig.solve_interval(&|u, prev| handover(&last, s_of(u), prev), &x) {
+            x = xs;
+            let kick_pts = handover(&last, s_of(u), x).kick;
+            out.push(rig.frame(t0 + (k as f64 - 1.0 + tu) * SHIFT_DT_S, x, kick_pts, false, 1));
+        }
     }
-    // Shift back: both feet down, the CoM back to the stance.
+    // Shift back: both feet down, the CoM back to the stance and the joints to the
+    // neutral pose (the pull to it growing to W_NEUTRAL), so that the reference ends
+    // where the robot stands: a twisted stance left over from the swing (a hip yaw of
+    // 20-30 degrees, measured) would be unwound with both feet on the ground by whatever
+    // returns to standing after it.
     let t0 = out.last().map_or(0.0, |o| o.t);
+    let back = |p: f64, prev: [f64; NV]| {
+        let s = min_jerk(p.clamp(0.0, 1.0));
+        let mut t = dbl(sup_target * (1.0 - s) + stance_com.coords.xy() * s, prev);
+        t.posture = W_POSTURE + (W_NEUTRAL - W_POSTURE) * s;
+        t
+    };
     for k in 1..=n_shift + 1 {
-        let s = min_jerk((k - 1) as f64 / n_shift as f64);
-        let com = sup_target * (1.0 - s) + stance_com.coords.xy() * s;
-        x = rig.solve(&dbl(com, x), &x);
-        out.push(rig.frame(t0 + k as f64 * SHIFT_DT_S, x, None, true, 2));
+        let p_of = |u: f64| (k as f64 - 2.0 + u) / n_shift as f64;
+        for (_, tu, xs) in rig.solve_interval(&|u, prev| back(p_of(u), prev), &x) {
+            x = xs;
+            out.push(rig.frame(t0 + (k as f64 - 1.0 + tu) * SHIFT_DT_S, x, None, true, 2));
+        }
     }
     // Settle: both feet down, the stance CoM, the servos relaxed (see kick_gains).
     let t0 = out.last().map_or(0.0, |o| o.t);
@@ -1071,10 +1147,8 @@ pub fn retarget_balanced(
     let out: Vec<(f64, [f64; NV], KeypointFrame, bool)> =
         out.into_iter().map(|o| (o.t, o.x, o.pts, o.double)).collect();
     let t_in_end = out[n_in].0;
-    let handover_s = [
-        [t_in_end, out[n_in + n_hand].0],
-        [out[swing_last - n_hand].0, out[swing_last].0],
-    ];
+    let handover_s = [[t_in_end, out[lift_end].0], [out[down_start].0, out[swing_last].0]];
+    let descent_s = out[descent_start].0;
 
     // Frames, checks.
     let mut frames = Vec::with_capacity(out.len());
@@ -1167,7 +1241,7 @@ pub fn retarget_balanced(
         robot_config_fnv1a64: marta_runtime::contract::robot_hash(cfg),
         retarget: info,
     };
-    let gains = kick_gains(cfg, relax_s);
+    let gains = kick_gains(cfg, model, descent_s, relax_s);
     Ok(Balanced {
         reference: ReferenceMotion::new(meta, frames)?.with_gains(gains.clone())?,
         gains,
@@ -1216,26 +1290,40 @@ fn strike_offset(rig: &Rig, toe: &Point3<f64>) -> Vector3<f64> {
 
 /// The gain profile of a balanced kick: every MX servo (the support leg's first: at
 /// P = 64 a leg is less stiff than gravity, issue 10) at [`MAX_P_GAIN`] from the start
-/// of the weight shift to the end of the shift back, the configured gains from `relax_s`
-/// on (both feet down, the CoM back over the stance).
-pub fn kick_gains(cfg: &RobotConfig, relax_s: f64) -> GainProfile {
+/// of the weight shift; from `landing_s` (the set-down's straight descent) the kicking
+/// leg back at its configured gains, so that the foot meets the ground compliant instead
+/// of pushing the body over the support foot's edge (measured open-loop: at P = 254 the
+/// landing foot lifts the robot's kicking side and it rolls out over the support foot in
+/// the shift back); every servo at its configured gains from `relax_s` on (both feet down,
+/// the CoM back over the stance).
+pub fn kick_gains(cfg: &RobotConfig, model: &RobotModel, landing_s: f64, relax_s: f64) -> GainProfile {
     let base = configured_p_gains(cfg);
     let mut stiff = base;
     for p in stiff.iter_mut().filter(|p| **p != 0) {
         *p = MAX_P_GAIN;
     }
-    GainProfile {
-        phases: vec![
-            GainPhase {
-                name: "kick_stiff".into(),
-                from_s: 0.0,
-                p_gain: stiff,
-            },
-            GainPhase {
-                name: "both_feet_down".into(),
-                from_s: relax_s,
-                p_gain: base,
-            },
-        ],
+    let mut landing = stiff;
+    for j in &model.joints {
+        if model.links[j.child].group == BodyGroup::RightLeg {
+            landing[j.order] = base[j.order];
+        }
     }
+    let mut phases = vec![GainPhase {
+        name: "kick_stiff".into(),
+        from_s: 0.0,
+        p_gain: stiff,
+    }];
+    if landing_s < relax_s {
+        phases.push(GainPhase {
+            name: "landing".into(),
+            from_s: landing_s,
+            p_gain: landing,
+        });
+    }
+    phases.push(GainPhase {
+        name: "both_feet_down".into(),
+        from_s: relax_s,
+        p_gain: base,
+    });
+    GainProfile { phases }
 }
