@@ -333,7 +333,7 @@ fn gains_stiffen_the_support_leg_until_both_feet_are_down() {
 }
 
 #[test]
-#[ignore = "fails today: the balanced kicks stay up through the lift-off and the strike but fall in the late swing (a growing sideways rock on the support foot; issue 10 item 5 unmet, sim/data/motion/README.md)"]
+#[ignore = "fails today: 2 of the 3 seeds stay up; the third falls in a sideways sway the strike starts, which the servos barely damp (issue 10 item 5 unmet, sim/data/motion/README.md)"]
 fn open_loop_replay_of_the_balanced_synthetic_kick_stays_up_and_hits() {
     let (cfg, _, b) = balanced(&synthetic_kick());
     let rep = replay::open_loop(&b.reference, Arc::new(cfg), 3, 7, 2).unwrap();
@@ -377,11 +377,13 @@ fn the_committed_video_reference_fits_the_robot() {
     marta_sim::motion::reference::ReferenceMotion::load_checked(&path, &cfg).unwrap();
 }
 
-/// The committed balanced video reference, played open-loop on two seeds: a kick of a
+/// The committed balanced video reference, played open-loop on four seeds: a kick of a
 /// few seconds' swing, not tens (the time scaling slows each moment by what it needs),
-/// that stays up through the lift-off and the strike and moves the ball on every seed
-/// (measured over 50 seeds in sim/data/motion/README.md). The reference before the
-/// lift-off phase and the torque bound fell within a second of lift-off and was 41.7 s long.
+/// that stays up through the lift-off and the strike, moves the ball on every seed and
+/// ends standing on at least two (measured over 50 seeds in sim/data/motion/README.md:
+/// 60 % upright; seeds 0 and 3 of these four). The reference before the lift-off phase
+/// and the torque bound fell within a second of lift-off and was 41.7 s long; the one
+/// before the sub-stepped solve and the compliant landing ended upright on no seed.
 #[test]
 fn open_loop_the_committed_video_kick_stands_through_the_lift_off_and_hits() {
     let cfg = Arc::new(cfg());
@@ -390,7 +392,9 @@ fn open_loop_the_committed_video_kick_stands_through_the_lift_off_and_hits() {
     let info = r.meta.retarget.balance.clone().expect("a balanced reference");
     assert!(r.duration_s() <= 30.0, "{} s", r.duration_s());
     assert!(info.time_scale < 10.0, "{info:?}");
-    let rep = replay::open_loop(&r, cfg, 2, 0, 2).unwrap();
+    let rep = replay::open_loop(&r, cfg, 4, 0, 2).unwrap();
+    let upright = rep.per_episode.iter().filter(|e| e.upright).count();
+    assert!(upright >= 2, "{upright} of 4 upright: {:#?}", rep.per_episode);
     for e in &rep.per_episode {
         assert!(e.hit, "{e:?}");
         let strike = replay::OPEN_LOOP_RAMP_S + r.meta.retarget.strike_time_s;

@@ -689,14 +689,17 @@ impl Rig {
                 l
             })
             .collect();
-        let total: f64 = lens.iter().sum();
+        // Every sub-step keeps a thousandth of an even share, so that the times increase
+        // strictly even where one does not move.
+        let floor = 1e-3 * lens.iter().sum::<f64>() / n as f64;
+        let total: f64 = lens.iter().map(|l| l + floor).sum();
         let mut acc = 0.0;
         steps
             .into_iter()
             .zip(lens)
             .map(|((u, xs), l)| {
-                acc += l;
-                let tu = if total > 0.0 { acc / total } else { u };
+                acc += l + floor;
+                let tu = if total > 0.0 { (acc / total).min(1.0) } else { u };
                 (u, tu, xs)
             })
             .collect()

@@ -51,11 +51,11 @@ pub fn zmp_track(model: &RobotModel, frames: &[MotionFrame]) -> ZmpTrack {
         .map(|i| {
             let dt = (frames[i + 1].0 - frames[i].0).max(1e-9);
             let mut h = Vector3::zeros();
-            for l in 0..nl {
-                let (r0, r1) = (poses[i][l].rotation, poses[i + 1][l].rotation);
+            for ((p0, p1), link) in poses[i].iter().zip(&poses[i + 1]).zip(&model.links) {
+                let (r0, r1) = (p0.rotation, p1.rotation);
                 let w = (r1 * r0.inverse()).scaled_axis() / dt;
                 let r = r0.slerp(&r1, 0.5).to_rotation_matrix();
-                let i_world: Matrix3<f64> = r.matrix() * model.links[l].inertia * r.matrix().transpose();
+                let i_world: Matrix3<f64> = r.matrix() * link.inertia * r.matrix().transpose();
                 h += i_world * w;
             }
             h
@@ -78,8 +78,8 @@ pub fn zmp_track(model: &RobotModel, frames: &[MotionFrame]) -> ZmpTrack {
         );
         let hdot = (h_mid[k] - h_mid[k - 1]) / (0.5 * (h1 + h2));
         let (mut num_x, mut num_y, mut den) = (0.0, 0.0, 0.0);
-        for l in 0..nl {
-            let m = model.links[l].mass;
+        for (l, link) in model.links.iter().enumerate() {
+            let m = link.mass;
             let p = com_l[i][l];
             let a =
                 2.0 * (com_l[k + 1][l] * h1 - com_l[k][l] * (h1 + h2) + com_l[k - 1][l] * h2) / (h1 * h2 * (h1 + h2));
@@ -144,102 +144,4 @@ mod tests {
             assert!((a.y - b.y).abs() < 1e-9);
         }
     }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn model() -> (marta_config::config::RobotConfig, RobotModel) {
-        let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
-        let m = RobotModel::new(&cfg).unwrap();
-        (cfg, m)
-    }
-
-    #[test]
-    fn a_still_pose_has_its_zmp_at_its_com() {
-        let (cfg, m) = model();
-        let q = cfg.neutral_pose();
-        let root = m.standing_root(&q);
-        let frames: Vec<MotionFrame> = (0..5).map(|i| (0.02 * i as f64, root, q)).collect();
-        let z = zmp_track(&m, &frames);
-        for (a, b) in z.zmp.iter().zip(&z.com) {
-            assert!((a - b).norm() < 1e-9, "{a} {b}");
-        }
-    }
-
-    #[test]
-    fn accelerating_the_body_forward_moves_the_zmp_back() {
-        // The whole robot translated with x = a t^2 / 2: the ground must push it forward,
-        // so the ZMP lies behind the CoM by a * z_com / g.
-        let (cfg, m) = model();
-        let q = cfg.neutral_pose();
-        let root = m.standing_root(&q);
-        let acc = 1.0;
-        let frames: Vec<MotionFrame> = (0..5)
-            .map(|i| {
-                let t = 0.05 * i as f64;
-                (t, Isometry3::translation(0.5 * acc * t * t, 0.0, 0.0) * root, q)
-            })
-            .collect();
-        let z = zmp_track(&m, &frames);
-        let c = m.com(&m.forward_kinematics(&root, &q));
-        let expect = -acc * c.z / GRAVITY;
-        for (a, b) in z.zmp.iter().zip(&z.com) {
-            assert!(((a.x - b.x) - expect).abs() < 1e-6, "{} vs {expect}", a.x - b.x);
-            assert!((a.y - b.y).abs() < 1e-9);
-        }
-    }
-}
-
-/// Static stability of a single-support pose held by position servos: the smallest
-/// eigenvalue of the potential energy's Hessian over the joints the servos hold
-/// (`stiffness[j] > 0`), N m/rad, with the support foot flat and fixed:
-/// `diag(K) + M g d2 z_com / dq2`. Negative: the servos are softer than gravity's pull in
-/// some direction, and the pose sags away from its goal (slowly, at the servos' damping)
-/// even with the CoM over the foot. Returns the eigenvalue and its joint-space direction.
-pub fn static_stiffness_margin(
-    model: &RobotModel,
-    foot: usize,
-    q: &[f64; JOINT_COUNT],
-    stiffness: &[f64; JOINT_COUNT],
-) -> (f64, Vec<(usize, f64)>) {
-    let z = |q: &[f64; JOINT_COUNT]| -> f64 {
-        let rel = model.forward_kinematics(&Isometry3::identity(), q);
-        let root = rel[foot].inverse();
-        model.com(&model.forward_kinematics(&root, q)).z
-    };
-    let held: Vec<usize> = (0..JOINT_COUNT).filter(|&j| stiffness[j] > 0.0).collect();
-    let n = held.len();
-    let h = 1e-4;
-    let mg = model.mass * GRAVITY;
-    let mut hess = nalgebra::DMatrix::<f64>::zeros(n, n);
-    let f0 = z(q);
-    for a in 0..n {
-        for b in a..n {
-            let (i, j) = (held[a], held[b]);
-            let at = |di: f64, dj: f64| {
-                let mut x = *q;
-                x[i] += di;
-                x[j] += dj;
-                z(&x)
-            };
-            let v = if i == j {
-                (at(h, 0.0) - 2.0 * f0 + at(-h, 0.0)) / (h * h)
-            } else {
-                (at(h, h) - at(h, -h) - at(-h, h) + at(-h, -h)) / (4.0 * h * h)
-            };
-            hess[(a, b)] = mg * v;
-            hess[(b, a)] = mg * v;
-        }
-        hess[(a, a)] += stiffness[held[a]];
-    }
-    let eig = nalgebra::SymmetricEigen::new(hess);
-    let (k, lo) = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .fold((0, f64::INFINITY), |acc, (k, &v)| if v < acc.1 { (k, v) } else { acc });
-    let dir = eig.eigenvectors.column(k);
-    (lo, held.iter().enumerate().map(|(a, &j)| (j, dir[a])).collect())
 }
