@@ -656,39 +656,30 @@ impl Rig {
     /// time, and its state.
     fn solve_interval(&self, at: &dyn Fn(f64, [f64; NV]) -> Targets, x: &[f64; NV]) -> Vec<(f64, f64, [f64; NV])> {
         let x1 = self.solve(&at(1.0, *x), x);
-        let step = (0..JOINT_COUNT).map(|j| (x1[j] - x[j]).abs()).fold(0.0, f64::max);
+        let step = joint_step(&x1, x);
         let n = ((step / MAX_STEP_RAD).ceil() as usize).clamp(1, MAX_SUBSTEPS);
         if n == 1 {
             return vec![(1.0, 1.0, x1)];
         }
+        // Each sub-step's state and its largest joint step from the last.
         let mut xk = *x;
-        let mut largest = 0.0_f64;
-        let steps: Vec<(f64, [f64; NV])> = (1..=n)
+        let (steps, lens): (Vec<(f64, [f64; NV])>, Vec<f64>) = (1..=n)
             .map(|k| {
                 let u = k as f64 / n as f64;
                 let xn = self.solve(&at(u, xk), &xk);
-                largest = largest.max((0..JOINT_COUNT).map(|j| (xn[j] - xk[j]).abs()).fold(0.0, f64::max));
+                let l = joint_step(&xn, &xk);
                 xk = xn;
-                (u, xk)
+                ((u, xn), l)
             })
-            .collect();
+            .unzip();
         // A jump the sub-steps do not spread (the solution switches branch at one u) is
         // no smoother in a shorter slot: keep the one step.
-        if largest > 0.5 * step {
+        if lens.iter().copied().fold(0.0, f64::max) > 0.5 * step {
             return vec![(1.0, 1.0, x1)];
         }
         // Each sub-step gets the interval's time in proportion to its largest joint
         // step, so that the joints move at an even pace through it (what the time
         // scaling then slows is the interval's motion, not an artefact of the split).
-        let mut prev = *x;
-        let lens: Vec<f64> = steps
-            .iter()
-            .map(|(_, xs)| {
-                let l = (0..JOINT_COUNT).map(|j| (xs[j] - prev[j]).abs()).fold(0.0, f64::max);
-                prev = *xs;
-                l
-            })
-            .collect();
         // Every sub-step keeps a thousandth of an even share, so that the times increase
         // strictly even where one does not move.
         let floor = 1e-3 * lens.iter().sum::<f64>() / n as f64;
@@ -704,6 +695,12 @@ impl Rig {
             })
             .collect()
     }
+}
+
+/// Largest joint-angle difference between two states, rad (the floating base not
+/// counted).
+fn joint_step(a: &[f64; NV], b: &[f64; NV]) -> f64 {
+    (0..JOINT_COUNT).map(|j| (a[j] - b[j]).abs()).fold(0.0, f64::max)
 }
 
 /// One frame of a balanced reference while it is built.
@@ -1049,8 +1046,6 @@ pub fn retarget_balanced(
     };
     let n_hand = frames_of(HANDOVER_S);
     let (first, _) = swing_targets(lift, 1.0, x);
-    // Frame indices of the handovers' ends (sub-steps add frames) and of the start of the
-    // set-down's straight descent.
     let t0 = out.last().map_or(0.0, |o| o.t);
     for k in 1..=n_hand {
         let s_of = |u: f64| (k as f64 - 1.0 + u) / n_hand as f64;
@@ -1060,6 +1055,8 @@ pub fn retarget_balanced(
             out.push(rig.frame(t0 + (k as f64 - 1.0 + tu) * SHIFT_DT_S, x, kick_pts, false, 1));
         }
     }
+    // Frame indices of the handovers' ends (sub-steps add frames) and of the start of the
+    // set-down's straight descent.
     let lift_end = out.len() - 1;
     // Swing.
     let t0 = out.last().map_or(0.0, |o| o.t) + SHIFT_DT_S - c.times_s[lift];
