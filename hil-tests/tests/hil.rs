@@ -6,9 +6,9 @@
 //! 4. the robot stands for 10 s through the drivers;
 //! 5. every injected fault is detected and reported with bus and servo ID (virtual only);
 //! 6. the same on a Protocol 2.0 bus (virtual only: needs MX-64(2.0) firmware);
-//! 7. P gains written while running through `Robot::write_gains` read back from every
-//!    MX-64 over the wire (AX-12s untouched); virtually also on 2.0 buses, and the
-//!    simulated servos' stiffness follows.
+//! 7. P and D gains written while running through `Robot::write_gains` read back from
+//!    every MX-64 over the wire (AX-12s untouched; a 2.0 bus takes P only and refuses a D
+//!    change); virtually also on 2.0 buses, and the simulated servos' gains follow.
 
 use std::collections::BTreeSet;
 use std::sync::Arc;
@@ -25,7 +25,7 @@ use marta_runtime::drivers::provision::{provision_bus, verify_bus};
 use marta_runtime::drivers::servo_bus::{p2_position_p_gain, ServoBus, POSITION_P_GAIN_V2};
 use marta_runtime::drivers::{DriverCause, DynamixelRobot};
 use marta_runtime::dynamixel::table::{ax12, mx64_v1, Register, Variant};
-use marta_runtime::gains::configured_p_gains;
+use marta_runtime::gains::PositionGains;
 
 fn skip(what: &str) {
     eprintln!("skipped on hardware: {what} needs the virtual devices");
@@ -457,87 +457,124 @@ fn enable_false_reaches_every_servo_and_names_the_ones_it_cannot() {
     }
 }
 
-/// The register a joint's P gain reads back from, and the value `p` (1.0 units) reads as;
-/// an AX-12's address-28 register (CW Compliance Slope) and its configured slope.
-fn gain_register(j: &marta_config::config::JointConfig, protocol: Protocol, p: u8) -> (&'static Register, i64) {
+/// The registers a joint's gains read back from and the values that P and D (1.0 units)
+/// read as: an MX-64's P Gain and D Gain on 1.0, its Position P Gain on 2.0 (16 x P; its D
+/// is not written there); an AX-12's address-28 register (CW Compliance Slope), its
+/// configured slope.
+fn gain_registers(
+    j: &marta_config::config::JointConfig,
+    protocol: Protocol,
+    p: u8,
+    d: u8,
+) -> Vec<(&'static Register, i64)> {
     match (j.gains, protocol) {
-        (ServoGains::Compliance { slope, .. }, _) => (&ax12::CW_COMPLIANCE_SLOPE, i64::from(slope)),
-        (ServoGains::Pid { .. }, Protocol::V1) => (&mx64_v1::P_GAIN, i64::from(p)),
-        (ServoGains::Pid { .. }, Protocol::V2) => (&POSITION_P_GAIN_V2, i64::from(p2_position_p_gain(p))),
+        (ServoGains::Compliance { slope, .. }, _) => vec![(&ax12::CW_COMPLIANCE_SLOPE, i64::from(slope))],
+        (ServoGains::Pid { .. }, Protocol::V1) => {
+            vec![(&mx64_v1::P_GAIN, i64::from(p)), (&mx64_v1::D_GAIN, i64::from(d))]
+        }
+        (ServoGains::Pid { .. }, Protocol::V2) => vec![(&POSITION_P_GAIN_V2, i64::from(p2_position_p_gain(p)))],
     }
 }
 
-/// Read every joint's gain register of `t` over the wire (the drivers closed).
-fn read_gains(t: &Target) -> Vec<(usize, i64)> {
+/// Read every joint's gain registers of `t` over the wire (the drivers closed): joint,
+/// register, value.
+fn read_gains(t: &Target) -> Vec<(usize, &'static Register, i64)> {
     let cfg = t.cfg();
     let mut out = Vec::new();
     for (b, bus_cfg) in cfg.buses.iter().enumerate() {
         let mut bus: ServoBus<_> = t.open_bus(b, driver_options().bus).expect("open bus");
         for j in cfg.joints.iter().filter(|j| j.bus == b) {
-            let (reg, _) = gain_register(j, bus_cfg.protocol, 0);
-            let (got, _) = bus
-                .read_register(j.id, reg)
-                .unwrap_or_else(|e| panic!("bus {} servo {}: read {}: {e}", bus_cfg.name, j.id, reg.name));
-            out.push((j.index, got));
+            for (reg, _) in gain_registers(j, bus_cfg.protocol, 0, 0) {
+                let (got, _) = bus
+                    .read_register(j.id, reg)
+                    .unwrap_or_else(|e| panic!("bus {} servo {}: read {}: {e}", bus_cfg.name, j.id, reg.name));
+                out.push((j.index, reg, got));
+            }
         }
     }
     out
 }
 
 /// Write a schedule's phase through `DynamixelRobot` while it holds the neutral pose, then
-/// read every servo's gain register back over the wire and put the originals back. The
+/// read every servo's gain registers back over the wire and put the originals back. The
 /// phase: every MX-64 a little stiffer than configured, by a different amount per joint
-/// (so a servo answering for another would show), at most +8 (brief on hardware).
+/// (so a servo answering for another would show), at most +8 in P and +5 in D on 1.0 buses
+/// (brief on hardware); a 2.0 bus keeps its configured D, and a D change there is refused.
 fn gains_round_trip(t: &Target) {
     let cfg = t.cfg().clone();
     let before = read_gains(t);
-    let configured = configured_p_gains(&cfg);
-    let phase: [u8; marta_config::JOINT_COUNT] = std::array::from_fn(|j| {
-        if configured[j] == 0 {
-            0
-        } else {
-            configured[j] + 1 + (j % 8) as u8
-        }
-    });
+    let configured = PositionGains::configured(&cfg);
+    let v2 = |j: usize| cfg.buses[cfg.joints[j].bus].protocol == Protocol::V2;
+    let phase = PositionGains {
+        p: std::array::from_fn(|j| match configured.p[j] {
+            0 => 0,
+            p => p + 1 + (j % 8) as u8,
+        }),
+        d: std::array::from_fn(|j| match configured.p[j] {
+            0 => 0,
+            _ if v2(j) => configured.d[j],
+            _ => configured.d[j] + 1 + (j % 5) as u8,
+        }),
+    };
     let (mut robot, neutral) = start(&cfg);
     run(&mut robot, 10, neutral);
     robot.write_gains(&phase).expect("write gains");
     let frame = run(&mut robot, 20, neutral);
     assert!(frame.joints.status.iter().all(|s| s.ok()), "{:?}", frame.joints.status);
     if let Some(d) = t.devices() {
-        // The simulated servos run the written gains (their stiffness), AX-12s none.
+        // The simulated servos run the written gains (their stiffness and damping), AX-12s
+        // none; on a 2.0 bus the D the servo started with.
         let s = d.snapshot();
-        assert_eq!(s.p_gain, phase, "simulated servos' P gains");
+        assert_eq!(s.p_gain, phase.p, "simulated servos' P gains");
+        assert_eq!(s.d_gain, phase.d, "simulated servos' D gains");
     }
     // A value no MX-64 takes is refused before anything is sent, naming bus and servo.
     let knee = cfg.joint_index("LeftKneePitch").unwrap();
-    let mut bad = phase;
-    bad[knee] = 255;
-    let e = robot.write_gains(&bad).expect_err("P 255 refused");
-    assert_eq!(
-        (&*e.bus, e.servo, e.kind()),
-        (
-            cfg.buses[cfg.joints[knee].bus].name.as_str(),
-            Some(cfg.joints[knee].id),
-            FaultKind::Config
-        )
-    );
-    assert!(e.to_string().contains("P gain 255"), "{e}");
-    assert!(robot.shutdown().is_empty());
-    for (j, got) in read_gains(t) {
-        let joint = &cfg.joints[j];
-        let (reg, want) = gain_register(joint, cfg.buses[joint.bus].protocol, phase[j]);
+    let refused = |bad: PositionGains, robot: &mut DynamixelRobot, what: &str| {
+        let e = robot.write_gains(&bad).expect_err(what);
         assert_eq!(
-            got, want,
+            (&*e.bus, e.servo, e.kind()),
+            (
+                cfg.buses[cfg.joints[knee].bus].name.as_str(),
+                Some(cfg.joints[knee].id),
+                FaultKind::Config
+            )
+        );
+        assert!(e.to_string().contains(what), "{e}");
+    };
+    let mut bad = phase;
+    bad.p[knee] = 255;
+    refused(bad, &mut robot, "P gain 255");
+    let mut bad = phase;
+    bad.d[knee] = 255;
+    refused(bad, &mut robot, "D gain 255");
+    if v2(knee) {
+        let mut bad = phase;
+        bad.d[knee] = configured.d[knee] + 1;
+        refused(bad, &mut robot, "Protocol 2.0 servo keeps its configured D");
+    }
+    assert!(robot.shutdown().is_empty());
+    let written = read_gains(t);
+    for &(j, reg, got) in &written {
+        let joint = &cfg.joints[j];
+        let want = gain_registers(joint, cfg.buses[joint.bus].protocol, phase.p[j], phase.d[j])
+            .into_iter()
+            .find(|(r, _)| r.name == reg.name)
+            .map(|(_, v)| v);
+        assert_eq!(
+            Some(got),
+            want,
             "{} (bus {}, servo {}): {}",
-            joint.name, cfg.buses[joint.bus].name, joint.id, reg.name
+            joint.name,
+            cfg.buses[joint.bus].name,
+            joint.id,
+            reg.name
         );
     }
     // Put the servos back as they were.
-    for (b, bus_cfg) in cfg.buses.iter().enumerate() {
+    for (b, _) in cfg.buses.iter().enumerate() {
         let mut bus = t.open_bus(b, driver_options().bus).expect("open bus");
-        for &(j, value) in before.iter().filter(|(j, _)| cfg.joints[*j].bus == b) {
-            let (reg, _) = gain_register(&cfg.joints[j], bus_cfg.protocol, 0);
+        for &(j, reg, value) in before.iter().filter(|(j, _, _)| cfg.joints[*j].bus == b) {
             bus.write_register(cfg.joints[j].id, reg, value).expect("restore gain");
         }
     }

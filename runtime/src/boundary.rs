@@ -6,7 +6,7 @@
 //!            | observe/infer/... |   write(&JointTargets)     |  SimRobot      |
 //!            |                   | -------------------------> |  DynamixelRobot|
 //!            +-------------------+   enable(bool), clock,     +----------------+
-//!                                    write_gains(&[u8; 25])
+//!                                    write_gains(&PositionGains)
 //! ```
 //!
 //! Frames are fixed-size and filled in place: no allocation per call. Joint order is
@@ -197,13 +197,15 @@ pub trait Robot {
     /// Torque on (`true`) or off on every servo.
     fn enable(&mut self, on: bool) -> Result<(), Self::Error>;
 
-    /// Set the position P gain of every MX-series servo while running, joint order, in
-    /// the units of [`crate::gains`] (the Protocol 1.0 P gain register, 1..=254; a
-    /// Protocol 2.0 servo gets Position P Gain = 16 x P). Entries of servos without a P
-    /// gain (AX-12: compliance) are skipped. A value outside 1..=254 on an MX servo is
-    /// refused before anything is sent (kind [`FaultKind::Config`]). Takes effect on the
-    /// servos' next control tick; allocation-free.
-    fn write_gains(&mut self, p_gain: &[u8; JOINT_COUNT]) -> Result<(), Self::Error>;
+    /// Set the position P and D gains of every MX-series servo while running, joint order,
+    /// in the units of [`crate::gains`] (the Protocol 1.0 registers: P 1..=254 at 28, D
+    /// 0..=254 at 26, written with the configured I at 27 in one packet; a Protocol 2.0
+    /// servo gets Position P Gain = 16 x P, and a D other than its configured one is
+    /// refused, having no known 2.0 scale). Entries of servos without them (AX-12:
+    /// compliance) are skipped. A value out of range on an MX servo is refused before
+    /// anything is sent (kind [`FaultKind::Config`]). Takes effect on the servos' next
+    /// control tick; allocation-free.
+    fn write_gains(&mut self, gains: &crate::gains::PositionGains) -> Result<(), Self::Error>;
 
     /// The robot's clock, ns since it was opened.
     fn now_ns(&self) -> u64;

@@ -1011,7 +1011,7 @@ mod tests {
             self.pose = t.position_rad;
             Ok(())
         }
-        fn write_gains(&mut self, _p: &[u8; JOINT_COUNT]) -> Result<(), Never> {
+        fn write_gains(&mut self, _g: &crate::gains::PositionGains) -> Result<(), Never> {
             Ok(())
         }
         fn enable(&mut self, on: bool) -> Result<(), Never> {

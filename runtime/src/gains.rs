@@ -1,4 +1,5 @@
-//! Servo stiffness schedules: the P gain each MX-series joint runs with, phase by phase.
+//! Servo stiffness schedules: the P (and D) gain each MX-series joint runs with, phase by
+//! phase.
 //!
 //! A kick needs single support, and a support leg at the shipped P = 64 is less stiff than
 //! gravity's pull on the body above it (issue 10's measurement). A [`GainProfile`] is the
@@ -7,11 +8,14 @@
 //! file and in the policy contract, modelled by the simulator, and written to the servos
 //! by the deployed loop.
 //!
-//! Units: the MX-series P gain register as written over Protocol 1.0 (address 28, one
-//! byte, 0..=254; Kp = P / 8 PWM counts per tick of error), the unit of
-//! `marta.toml`'s `p`. Protocol 2.0 firmware takes the same stiffness as
-//! Position P Gain = 16 x P (KPP = P / 128); the driver converts. AX-12 joints have
-//! no P gain: their entry must equal the value they run with (0 = not applicable).
+//! Units: the MX-series P and D gain registers as written over Protocol 1.0 (P at address
+//! 28, D at 26, one byte each, 0..=254; Kp = P / 8 PWM counts per tick of error, Kd = D x
+//! 4 / 1000 counts per tick/s), the units of `marta.toml`'s `p` and `d`. Protocol 2.0
+//! firmware takes the same stiffness as Position P Gain = 16 x P (KPP = P / 128); the driver
+//! converts. Its D gain (address 80) has no stated relation to 1.0's, so a phase may change D
+//! only on 1.0 buses (the driver refuses otherwise). AX-12 joints have no P or D gain:
+//! their entries must be 0. A phase without `d_gain` keeps the configured D (every
+//! schedule written before D was scheduled).
 
 use marta_config::config::{RobotConfig, ServoGains};
 use marta_config::JOINT_COUNT;
@@ -21,9 +25,63 @@ use crate::boundary::Robot;
 
 /// Largest P gain register value of an MX-series servo (Protocol 1.0, address 28).
 pub const MAX_P_GAIN: u8 = 254;
+/// Largest D gain register value of an MX-series servo (Protocol 1.0, address 26).
+pub const MAX_D_GAIN: u8 = 254;
+
+/// Why an MX-series servo cannot take a gain ([`mx_gain_problem`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GainProblem {
+    /// Which gain, `'P'` or `'D'`.
+    pub gain: char,
+    /// Its value.
+    pub value: u8,
+    /// Why it is refused (`"outside 1..=254"`).
+    pub why: &'static str,
+}
+
+/// The range check of an MX-series servo's gains, one rule for the schedules, the drivers
+/// and the simulator: P in 1..=[`MAX_P_GAIN`], D in 0..=[`MAX_D_GAIN`]; `None` when both fit.
+pub fn mx_gain_problem(p: u8, d: u8) -> Option<GainProblem> {
+    if !(1..=MAX_P_GAIN).contains(&p) {
+        Some(GainProblem {
+            gain: 'P',
+            value: p,
+            why: "outside 1..=254",
+        })
+    } else if d > MAX_D_GAIN {
+        Some(GainProblem {
+            gain: 'D',
+            value: d,
+            why: "outside 0..=254",
+        })
+    } else {
+        None
+    }
+}
+
+/// The position-controller gains of every joint at one time, joint order, in the units of
+/// this module; 0 for joints without them (AX-12). What [`Robot::write_gains`] writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PositionGains {
+    /// P gain register per joint.
+    pub p: [u8; JOINT_COUNT],
+    /// D gain register per joint.
+    pub d: [u8; JOINT_COUNT],
+}
+
+impl PositionGains {
+    /// The gains of `marta.toml`.
+    pub fn configured(cfg: &RobotConfig) -> Self {
+        PositionGains {
+            p: configured_p_gains(cfg),
+            d: configured_d_gains(cfg),
+        }
+    }
+}
 
 /// One phase of a schedule: from `from_s` (time in the reference clip, s) on, until the
-/// next phase starts, every MX joint runs with `p_gain[j]`.
+/// next phase starts, every MX joint runs with `p_gain[j]` and `d_gain[j]` (the configured D
+/// without one).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GainPhase {
     /// Name of the phase, for people (`"double_support"`, `"single_support"`, ...).
@@ -32,6 +90,10 @@ pub struct GainPhase {
     pub from_s: f64,
     /// P gain register per joint, joint order; 0 for joints without one (AX-12).
     pub p_gain: [u8; JOINT_COUNT],
+    /// D gain register per joint, joint order; 0 for joints without one (AX-12). Absent:
+    /// the configured D gains.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub d_gain: Option<[u8; JOINT_COUNT]>,
 }
 
 /// A servo stiffness schedule over a clip's time. The first phase starts at 0.
@@ -69,6 +131,7 @@ impl GainProfile {
                 name: "configured".into(),
                 from_s: 0.0,
                 p_gain: configured_p_gains(cfg),
+                d_gain: None,
             }],
         }
     }
@@ -91,8 +154,9 @@ impl GainProfile {
     }
 
     /// Check the profile against the robot: at least one phase, the first at 0, times
-    /// finite and strictly increasing, MX gains within 1..=[`MAX_P_GAIN`], and AX-12
-    /// entries 0 ([`GainProfile::validate_with`] on `marta.toml`'s gains).
+    /// finite and strictly increasing, MX P gains within 1..=[`MAX_P_GAIN`], D gains within
+    /// 0..=[`MAX_D_GAIN`], and AX-12 entries 0 ([`GainProfile::validate_with`] on
+    /// `marta.toml`'s gains).
     pub fn validate(&self, cfg: &RobotConfig) -> Result<(), GainError> {
         let names: Vec<&str> = cfg.joint_names().collect();
         self.validate_with(&configured_p_gains(cfg), &names)
@@ -100,15 +164,19 @@ impl GainProfile {
 
     /// [`GainProfile::validate`] where only the robot's configured P gains and joint
     /// names are at hand (a policy contract): a joint configured 0 has no P gain (an AX-12)
-    /// and must stay 0; every other joint takes 1..=[`MAX_P_GAIN`].
+    /// and must stay 0 (P and D); every other joint takes P in 1..=[`MAX_P_GAIN`] and D in
+    /// 0..=[`MAX_D_GAIN`].
     pub fn validate_with(&self, configured: &[u8; JOINT_COUNT], joint_names: &[&str]) -> Result<(), GainError> {
         self.check_shape()?;
         for (k, ph) in self.phases.iter().enumerate() {
             for (j, (&c, &p)) in configured.iter().zip(&ph.p_gain).enumerate() {
+                let d = ph.d_gain.map_or(0, |d| d[j]);
                 let what = if c == 0 && p != 0 {
                     format!("P gain {p} on a servo without one (AX-12 compliance); must be 0")
-                } else if c != 0 && !(1..=MAX_P_GAIN).contains(&p) {
-                    format!("P gain {p} is outside 1..={MAX_P_GAIN}")
+                } else if c == 0 && d != 0 {
+                    format!("D gain {d} on a servo without one (AX-12 compliance); must be 0")
+                } else if let Some(bad) = (c != 0).then(|| mx_gain_problem(p, d)).flatten() {
+                    format!("{} gain {} is {}", bad.gain, bad.value, bad.why)
                 } else {
                     continue;
                 };
@@ -165,8 +233,8 @@ impl GainProfile {
 #[derive(Debug, Clone, PartialEq)]
 pub struct GainWriter {
     profile: GainProfile,
-    configured: [u8; JOINT_COUNT],
-    last: Option<[u8; JOINT_COUNT]>,
+    configured: PositionGains,
+    last: Option<PositionGains>,
     writes: u64,
 }
 
@@ -176,7 +244,7 @@ impl GainWriter {
     pub fn new(profile: GainProfile, cfg: &RobotConfig) -> Self {
         GainWriter {
             profile,
-            configured: configured_p_gains(cfg),
+            configured: PositionGains::configured(cfg),
             last: None,
             writes: 0,
         }
@@ -187,18 +255,25 @@ impl GainWriter {
         &self.profile
     }
 
-    /// The gains for clip time `clip_t_s` (`None`: outside the clip, the configured gains).
-    pub fn gains_at(&self, clip_t_s: Option<f64>) -> &[u8; JOINT_COUNT] {
+    /// The gains for clip time `clip_t_s` (`None`: outside the clip, the configured gains;
+    /// a phase without D gains: the configured D).
+    pub fn gains_at(&self, clip_t_s: Option<f64>) -> PositionGains {
         match clip_t_s {
-            Some(t) => &self.profile.at(t).p_gain,
-            None => &self.configured,
+            Some(t) => {
+                let ph = self.profile.at(t);
+                PositionGains {
+                    p: ph.p_gain,
+                    d: ph.d_gain.unwrap_or(self.configured.d),
+                }
+            }
+            None => self.configured,
         }
     }
 
     /// Write the gains for `clip_t_s` (see [`GainWriter::gains_at`]) if they differ from
     /// the last written; returns whether it wrote. A failed write is retried next call.
     pub fn apply<R: Robot + ?Sized>(&mut self, robot: &mut R, clip_t_s: Option<f64>) -> Result<bool, R::Error> {
-        let want = *self.gains_at(clip_t_s);
+        let want = self.gains_at(clip_t_s);
         if self.last == Some(want) {
             return Ok(false);
         }
@@ -218,6 +293,14 @@ impl GainWriter {
     pub fn writes(&self) -> u64 {
         self.writes
     }
+}
+
+/// The D gains of `marta.toml`, joint order (0 for compliance servos: no D gain).
+pub fn configured_d_gains(cfg: &RobotConfig) -> [u8; JOINT_COUNT] {
+    std::array::from_fn(|j| match cfg.joints[j].gains {
+        ServoGains::Pid { d, .. } => d,
+        ServoGains::Compliance { .. } => 0,
+    })
 }
 
 /// The P gains of `marta.toml`, joint order (0 for compliance servos: no P gain).
@@ -265,6 +348,41 @@ mod tests {
         assert_eq!(g.at(0.49).name, "configured");
         assert_eq!(g.at(0.5).name, "single_support");
         assert_eq!(g.at(9.0).name, "single_support");
+    }
+
+    #[test]
+    fn a_phase_without_d_gains_keeps_the_configured_d_and_one_with_them_writes_them() {
+        let cfg = cfg();
+        let knee = cfg.joint_index("LeftKneePitch").unwrap();
+        let neck = cfg.joint_index("NeckYaw").unwrap();
+        let mut g = GainProfile::constant(&cfg);
+        let mut damped = g.phases[0].clone();
+        damped.name = "damped".into();
+        damped.from_s = 1.0;
+        damped.d_gain = Some(configured_p_gains(&cfg).map(|p| if p == 0 { 0 } else { 128 }));
+        g.phases.push(damped);
+        g.validate(&cfg).unwrap();
+        let w = GainWriter::new(g.clone(), &cfg);
+        assert_eq!(w.gains_at(Some(0.5)).d, configured_d_gains(&cfg));
+        assert_eq!(w.gains_at(Some(1.5)).d[knee], 128);
+        assert_eq!(w.gains_at(Some(1.5)).d[neck], 0);
+        assert_eq!(w.gains_at(None), PositionGains::configured(&cfg));
+        // A file without d_gain (every schedule before D) reads as the configured D.
+        let json = serde_json::to_string(&GainProfile::constant(&cfg)).unwrap();
+        assert!(!json.contains("d_gain"), "{json}");
+        let back: GainProfile = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.phases[0].d_gain, None);
+        let back: GainProfile = serde_json::from_str(&serde_json::to_string(&g).unwrap()).unwrap();
+        assert_eq!(back, g);
+        // D on an AX-12, or above 254, is refused by name.
+        let mut bad = g.clone();
+        bad.phases[1].d_gain.as_mut().unwrap()[neck] = 4;
+        let e = bad.validate(&cfg).unwrap_err().to_string();
+        assert!(e.contains("NeckYaw") && e.contains("D gain 4"), "{e}");
+        let mut bad = g;
+        bad.phases[1].d_gain.as_mut().unwrap()[knee] = 255;
+        let e = bad.validate(&cfg).unwrap_err().to_string();
+        assert!(e.contains("LeftKneePitch") && e.contains("D gain 255"), "{e}");
     }
 
     #[test]

@@ -161,8 +161,11 @@ fn read_and_write_allocate_nothing() {
         robot.read(&mut frame).unwrap();
     }
     // A gain schedule's two phases, switched every 20 cycles (write_gains on a change).
-    let configured = marta_runtime::gains::configured_p_gains(&cfg);
-    let stiff = configured.map(|p| if p == 0 { 0 } else { 200 });
+    let configured = marta_runtime::gains::PositionGains::configured(&cfg);
+    let stiff = marta_runtime::gains::PositionGains {
+        p: configured.p.map(|p| if p == 0 { 0 } else { 200 }),
+        d: configured.p.map(|p| if p == 0 { 0 } else { 64 }),
+    };
     robot.write_gains(&stiff).unwrap();
     ALLOCATIONS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);

@@ -47,13 +47,18 @@ pub enum SimError {
         /// What was non-finite.
         what: String,
     },
-    /// A servo command the simulated servo refuses (a P gain outside 1..=254).
-    #[error("joint {joint}: P gain {p_gain} is outside 1..={max}", max = marta_runtime::gains::MAX_P_GAIN)]
+    /// A servo command the simulated servo refuses (a P gain outside 1..=254, a D gain
+    /// outside 0..=254).
+    #[error("joint {joint}: {gain} gain {value} is {why}")]
     InvalidGain {
         /// The joint's name.
         joint: String,
+        /// Which gain (`'P'` or `'D'`).
+        gain: char,
         /// The value.
-        p_gain: u8,
+        value: u8,
+        /// Why it is refused (`"outside 1..=254"`).
+        why: &'static str,
     },
 }
 

@@ -1181,19 +1181,22 @@ impl Robot for SimRobot {
 
     /// Applied at once (a register write takes effect on the servo's next tick; the
     /// goals' optional one-cycle latency models the loop's write order, not the servo).
-    fn write_gains(&mut self, p_gain: &[u8; JOINT_COUNT]) -> Result<(), SimError> {
+    fn write_gains(&mut self, gains: &marta_runtime::gains::PositionGains) -> Result<(), SimError> {
         // All or nothing: check every value before changing any servo.
-        for (s, &p) in self.servos.iter().zip(p_gain) {
-            if s.p_gain().is_some() && !(1..=marta_runtime::gains::MAX_P_GAIN).contains(&p) {
+        for (j, s) in self.servos.iter().enumerate().filter(|(_, s)| s.p_gain().is_some()) {
+            if let Some(bad) = marta_runtime::gains::mx_gain_problem(gains.p[j], gains.d[j]) {
                 return Err(SimError::InvalidGain {
                     joint: s.joint().name.clone(),
-                    p_gain: p,
+                    gain: bad.gain,
+                    value: bad.value,
+                    why: bad.why,
                 });
             }
         }
-        for (s, &p) in self.servos.iter_mut().zip(p_gain) {
+        for (j, s) in self.servos.iter_mut().enumerate() {
             // false for a compliance servo (AX-12): skipped.
-            s.set_p_gain(p);
+            s.set_p_gain(gains.p[j]);
+            s.set_d_gain(gains.d[j]);
         }
         Ok(())
     }
@@ -1228,7 +1231,7 @@ impl Robot for SimRobot {
 mod tests {
     use super::*;
     use marta_runtime::boundary::{FaultKind, RobotError};
-    use marta_runtime::gains::configured_p_gains;
+    use marta_runtime::gains::PositionGains;
 
     /// Regression (issue 11, item 4): the IMU's specific force and the pad forces were
     /// means over the control period, while the UM7 and foot-board drivers deliver each
@@ -1301,9 +1304,9 @@ mod tests {
         let sag = |r: &SimRobot| (r.joint_state(shoulder).angle - r.servo(shoulder).goal_rad()).abs();
         r.sleep_until_ns(1_500_000_000).unwrap();
         let soft = sag(&r);
-        let mut p = configured_p_gains(&cfg);
-        assert_eq!(p[shoulder], 32);
-        p[shoulder] = 254;
+        let mut p = PositionGains::configured(&cfg);
+        assert_eq!(p.p[shoulder], 32);
+        p.p[shoulder] = 254;
         r.write_gains(&p).unwrap();
         r.sleep_until_ns(2_500_000_000).unwrap();
         let stiff = sag(&r);
@@ -1321,13 +1324,26 @@ mod tests {
         let knee = cfg.joint_index("LeftKneePitch").unwrap();
         let neck = cfg.joint_index("NeckYaw").unwrap();
         assert_eq!(r.servo(shoulder).p_gain(), Some(254));
-        // An AX-12 entry is skipped (no P gain).
-        p[neck] = 99;
+        // An AX-12 entry is skipped (no P or D gain).
+        p.p[neck] = 99;
+        p.d[neck] = 99;
         r.write_gains(&p).unwrap();
-        assert_eq!(r.servo(neck).p_gain(), None);
+        assert_eq!((r.servo(neck).p_gain(), r.servo(neck).d_gain()), (None, None));
+        // D reaches the servo with P.
+        p.d[knee] = 128;
+        r.write_gains(&p).unwrap();
+        assert_eq!(r.servo(knee).d_gain(), Some(128));
+        // D 255 on an MX-64: refused by name.
+        p.d[knee] = 255;
+        let e = r.write_gains(&p).unwrap_err();
+        assert!(
+            e.to_string().contains("LeftKneePitch") && e.to_string().contains("D gain 255"),
+            "{e}"
+        );
+        p.d[knee] = 0;
         // 0 on an MX-64: refused by name, nothing changed (not even the valid entries).
-        p[knee] = 0;
-        p[0] = 100;
+        p.p[knee] = 0;
+        p.p[0] = 100;
         let e = r.write_gains(&p).unwrap_err();
         assert!(
             e.to_string().contains("LeftKneePitch") && e.to_string().contains("P gain 0"),

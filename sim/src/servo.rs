@@ -116,6 +116,27 @@ impl Servo {
         }
     }
 
+    /// Set the D gain register (MX-series PID servos; Kd = D x 4 / 1000), as a running
+    /// servo takes a write to address 26. Returns false, changing nothing, for a compliance
+    /// servo (AX-12), which has no D gain.
+    pub fn set_d_gain(&mut self, d_gain: u8) -> bool {
+        match &mut self.joint.gains {
+            ServoGains::Pid { d, .. } => {
+                *d = d_gain;
+                true
+            }
+            ServoGains::Compliance { .. } => false,
+        }
+    }
+
+    /// The D gain register in force (`None` for a compliance servo).
+    pub fn d_gain(&self) -> Option<u8> {
+        match self.joint.gains {
+            ServoGains::Pid { d, .. } => Some(d),
+            ServoGains::Compliance { .. } => None,
+        }
+    }
+
     /// The P gain register in force (`None` for a compliance servo).
     pub fn p_gain(&self) -> Option<u8> {
         match self.joint.gains {

@@ -330,6 +330,21 @@ fn gains_stiffen_the_support_leg_until_both_feet_are_down() {
         );
     }
     assert!(info.phase_ends_s[2] < b.reference.duration_s());
+    // Every phase damps every MX servo (D), none of the AX-12s (no D gain).
+    let configured = marta_runtime::gains::configured_p_gains(&cfg);
+    for ph in &b.gains.phases {
+        let d = ph
+            .d_gain
+            .unwrap_or_else(|| panic!("phase {} carries no D gains", ph.name));
+        for (j, joint) in cfg.joints.iter().enumerate() {
+            let want = if configured[j] == 0 {
+                0
+            } else {
+                marta_sim::motion::balance::KICK_D_GAIN
+            };
+            assert_eq!(d[j], want, "phase {}, {}", ph.name, joint.name);
+        }
+    }
 }
 
 #[test]

@@ -460,7 +460,7 @@ impl Robot for Playback {
         self.writes.push(t.position_rad);
         Ok(())
     }
-    fn write_gains(&mut self, _: &[u8; JOINT_COUNT]) -> Result<(), NoFrame> {
+    fn write_gains(&mut self, _: &marta_runtime::gains::PositionGains) -> Result<(), NoFrame> {
         Ok(())
     }
     fn enable(&mut self, _: bool) -> Result<(), NoFrame> {

@@ -101,13 +101,13 @@ impl Robot for Probe {
         self.writes += 1;
         self.inside(|s| s.write(t))
     }
-    fn write_gains(&mut self, p: &[u8; marta_config::JOINT_COUNT]) -> Result<(), SimError> {
+    fn write_gains(&mut self, g: &marta_runtime::gains::PositionGains) -> Result<(), SimError> {
         self.gain_writes += 1;
-        self.last_gains = Some(*p);
-        for (peak, &v) in self.peak_gains.iter_mut().zip(p) {
+        self.last_gains = Some(g.p);
+        for (peak, &v) in self.peak_gains.iter_mut().zip(&g.p) {
             *peak = (*peak).max(v);
         }
-        self.inside(|s| s.write_gains(p))
+        self.inside(|s| s.write_gains(g))
     }
     fn enable(&mut self, on: bool) -> Result<(), SimError> {
         ARMED.with(|a| a.set(false));

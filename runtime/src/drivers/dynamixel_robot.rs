@@ -5,9 +5,10 @@
 //! open:   one worker thread per bus (started once), UM7 and foot-board reader threads
 //! write:  targets -> ticks (direction, zero offset, clamped to the joint limits)
 //!         -> every worker in parallel: one SYNC_WRITE of Goal Position
-//! write_gains: P gains (1.0 register units, see crate::gains) checked, then every worker
-//!         in parallel: one SYNC_WRITE of the MX-64s' P Gain (1.0: 28, 1 byte) or
-//!         Position P Gain (2.0: 84, 2 bytes, 16 x P); AX-12s skipped
+//! write_gains: P and D gains (1.0 register units, see crate::gains) checked, then every
+//!         worker in parallel: one SYNC_WRITE of the MX-64s' D, I, P Gain (1.0: 26..=28,
+//!         3 bytes, I the configured one) or Position P Gain (2.0: 84, 2 bytes, 16 x P; D
+//!         stays the configured one); AX-12s skipped
 //! read:   every worker in parallel:
 //!           1.0  BULK_READ  36..41 (position, speed, load) of the healthy MX-64s
 //!                READ       36..41 of each AX-12 (the AX-12 has no bulk read)
@@ -47,14 +48,14 @@ use marta_config::servo::{Protocol, ServoModel};
 use marta_config::JOINT_COUNT;
 
 use super::foot_board::FootBoardReader;
-use super::servo_bus::ServoBus;
+use super::servo_bus::{PidWrite, ServoBus};
 use super::um7::Um7Reader;
 use super::{BusName, DriverCause, DriverError, JointCodec};
 use crate::boundary::{DeviceStatus, JointTargets, Robot, SensorFrame};
 use crate::dynamixel::table::{mx64_v1, mx64_v2, Register, Variant};
 use crate::dynamixel::v1::{BulkReadRequest, BusConfig, StatusError};
 use crate::dynamixel::ErrorKind;
-use crate::gains::MAX_P_GAIN;
+use crate::gains::{mx_gain_problem, GainProblem, PositionGains};
 
 /// Options of a [`DynamixelRobot`].
 #[derive(Debug, Clone)]
@@ -120,6 +121,22 @@ impl ServoInfo {
         self.codec.variant.model() == ServoModel::Mx64
     }
 
+    /// `marta.toml`'s I gain (0 for a compliance servo).
+    fn configured_i(&self) -> u8 {
+        match self.gains {
+            ServoGains::Pid { i, .. } => i,
+            ServoGains::Compliance { .. } => 0,
+        }
+    }
+
+    /// `marta.toml`'s D gain (0 for a compliance servo).
+    fn configured_d(&self) -> u8 {
+        match self.gains {
+            ServoGains::Pid { d, .. } => d,
+            ServoGains::Compliance { .. } => 0,
+        }
+    }
+
     fn torque_enable(&self) -> &'static Register {
         match self.codec.variant {
             Variant::Mx64V2 => &mx64_v2::TORQUE_ENABLE,
@@ -156,6 +173,8 @@ struct Slot {
     goals: [i32; JOINT_COUNT],
     /// P gain per servo of the worker (1.0 register units), for [`Op::Gains`].
     p_gains: [u8; JOINT_COUNT],
+    /// D gain per servo of the worker (1.0 register units), for [`Op::Gains`].
+    d_gains: [u8; JOINT_COUNT],
     readings: [Reading; JOINT_COUNT],
     errors: [Option<DriverError>; JOINT_COUNT],
     bus_error: Option<DriverError>,
@@ -262,6 +281,7 @@ impl DynamixelRobot {
                     op: Op::Read,
                     goals: [0; JOINT_COUNT],
                     p_gains: [0; JOINT_COUNT],
+                    d_gains: [0; JOINT_COUNT],
                     readings: [Reading {
                         status: DeviceStatus {
                             stale: true,
@@ -509,20 +529,30 @@ impl Robot for DynamixelRobot {
         })
     }
 
-    /// A value outside 1..=254 for an MX-64 is refused before any bus is touched, naming
-    /// the bus and servo; a whole bus's failure is returned as for [`Robot::write`].
-    fn write_gains(&mut self, p_gain: &[u8; JOINT_COUNT]) -> Result<(), DriverError> {
+    /// A P outside 1..=254 or a D outside 0..=254 for an MX-64, or a D other than the
+    /// configured one on a Protocol 2.0 bus, is refused before any bus is touched, naming the
+    /// bus and servo; a whole bus's failure is returned as for [`Robot::write`].
+    fn write_gains(&mut self, gains: &PositionGains) -> Result<(), DriverError> {
         // All or nothing: refuse before any bus is touched.
         for worker in &self.workers {
             for s in worker.servos.iter().filter(|s| s.has_p_gain()) {
-                let p = p_gain[s.joint];
-                if !(1..=MAX_P_GAIN).contains(&p) {
+                let (p, d) = (gains.p[s.joint], gains.d[s.joint]);
+                let refused = mx_gain_problem(p, d).or_else(|| {
+                    (s.codec.variant == Variant::Mx64V2 && d != s.configured_d()).then_some(GainProblem {
+                        gain: 'D',
+                        value: d,
+                        why: "a Protocol 2.0 servo keeps its configured D (the 2.0 D gain has no known 1.0 scale)",
+                    })
+                });
+                if let Some(GainProblem { gain, value, why }) = refused {
                     return Err(DriverError::new(
                         &worker.name,
                         Some(s.id),
                         DriverCause::InvalidGain {
                             joint: s.joint,
-                            p_gain: p,
+                            gain,
+                            value,
+                            why,
                         },
                     ));
                 }
@@ -530,7 +560,8 @@ impl Robot for DynamixelRobot {
         }
         round(&self.workers, &mut self.call_errors, Op::Gains, |w, slot| {
             for (k, s) in self.workers[w].servos.iter().enumerate() {
-                slot.p_gains[k] = p_gain[s.joint];
+                slot.p_gains[k] = gains.p[s.joint];
+                slot.d_gains[k] = gains.d[s.joint];
             }
         })
     }
@@ -602,8 +633,8 @@ struct WorkerState<P> {
     map: [usize; JOINT_COUNT],
     data: [u8; P2_STATE.1 * JOINT_COUNT],
     goals: [(u8, i32); JOINT_COUNT],
-    /// `(id, P)` of the MX-64s, the first `n_p_gains`, for [`Op::Gains`].
-    p_gains: [(u8, u8); JOINT_COUNT],
+    /// The position gains of the MX-64s, the first `n_p_gains`, for [`Op::Gains`].
+    p_gains: [PidWrite; JOINT_COUNT],
     n_p_gains: usize,
     scratch: [u8; 5 * JOINT_COUNT],
 }
@@ -636,7 +667,7 @@ impl<P: io::Read + io::Write> WorkerState<P> {
             map: [0; JOINT_COUNT],
             data: [0; P2_STATE.1 * JOINT_COUNT],
             goals: [(0, 0); JOINT_COUNT],
-            p_gains: [(0, 0); JOINT_COUNT],
+            p_gains: [PidWrite::default(); JOINT_COUNT],
             n_p_gains: 0,
             scratch: [0; 5 * JOINT_COUNT],
         }
@@ -659,7 +690,12 @@ impl<P: io::Read + io::Write> WorkerState<P> {
                 if slot.op == Op::Gains {
                     self.n_p_gains = 0;
                     for (k, s) in self.servos.iter().enumerate().filter(|(_, s)| s.has_p_gain()) {
-                        self.p_gains[self.n_p_gains] = (s.id, slot.p_gains[k]);
+                        self.p_gains[self.n_p_gains] = PidWrite {
+                            id: s.id,
+                            p: slot.p_gains[k],
+                            i: s.configured_i(),
+                            d: slot.d_gains[k],
+                        };
                         self.n_p_gains += 1;
                     }
                 }
@@ -701,7 +737,7 @@ impl<P: io::Read + io::Write> WorkerState<P> {
         if n == 0 {
             return;
         }
-        if let Err(e) = self.bus.write_p_gains(&self.p_gains[..n], &mut self.scratch) {
+        if let Err(e) = self.bus.write_position_gains(&self.p_gains[..n], &mut self.scratch) {
             self.bus_error = Some(e.on(&self.name));
         }
     }

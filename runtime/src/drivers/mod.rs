@@ -87,13 +87,18 @@ pub enum DriverCause {
         /// The value.
         value: f32,
     },
-    /// A P gain the driver refuses to send (outside 1..=254 on an MX-series servo).
-    #[error("joint {joint} P gain {p_gain} is outside 1..={max}", max = crate::gains::MAX_P_GAIN)]
+    /// A gain the driver refuses to send: on an MX-series servo a P outside 1..=254 or a D
+    /// outside 0..=254, or on a Protocol 2.0 servo a D other than its configured one.
+    #[error("joint {joint} {gain} gain {value}: {why}")]
     InvalidGain {
         /// Joint index.
         joint: usize,
+        /// Which gain (`'P'` or `'D'`).
+        gain: char,
         /// The value.
-        p_gain: u8,
+        value: u8,
+        /// Why it is refused.
+        why: &'static str,
     },
     /// A register does not hold what the configuration says.
     #[error("{register} is {actual}, expected {expected}")]

@@ -1,7 +1,7 @@
 //! One servo bus of either protocol, as the drivers and the provisioning tools see it:
 //! identify, scan, and read/write control-table registers by [`Register`] (address, size
 //! and sign from [`crate::dynamixel::table`]), plus the transactions of a control
-//! cycle ([`ServoBus::write_goals`], [`ServoBus::write_p_gains`] when the gain schedule
+//! cycle ([`ServoBus::write_goals`], [`ServoBus::write_position_gains`] when the gain schedule
 //! changes, and the reads in [`super::dynamixel_robot`]).
 //!
 //! | protocol | identify            | scan                               | register address |
@@ -281,34 +281,51 @@ impl<P: io::Read + io::Write> ServoBus<P> {
         Ok(())
     }
 
-    /// SYNC_WRITE the position P gains `(id, P)` of MX-64 servos, P in the units of
-    /// [`crate::gains`] (the 1.0 P gain register). 1.0: [`P_GAIN_V1`], 1 byte at 28;
-    /// 2.0: [`POSITION_P_GAIN_V2`] = 16 x P, 2 bytes at 84 (KPP = P2 / 128 = P / 8, the
-    /// same stiffness). Only MX-64s: an AX-12's address 28 is its CW Compliance Slope.
-    /// `scratch` holds the encoded entries (2 bytes per servo). One broadcast packet,
-    /// nothing answers; no allocation.
-    pub fn write_p_gains(&mut self, gains: &[(u8, u8)], scratch: &mut [u8]) -> Result<(), LinkError> {
+    /// SYNC_WRITE the position-controller gains of MX-64 servos, in the units of
+    /// [`crate::gains`] (the 1.0 registers). 1.0: D, I, P at [`D_GAIN_V1`]..=[`P_GAIN_V1`]
+    /// (26..=28, one byte each) in one packet; 2.0: [`POSITION_P_GAIN_V2`] = 16 x P, 2 bytes
+    /// at 84 (KPP = P2 / 128 = P / 8, the same stiffness), its D and I left as they are (the
+    /// caller refuses a D change there). Only MX-64s: an AX-12's 26..=29 are its compliance.
+    /// `scratch` holds the encoded entries (3 bytes per servo). One broadcast packet, nothing
+    /// answers; no allocation.
+    pub fn write_position_gains(&mut self, gains: &[PidWrite], scratch: &mut [u8]) -> Result<(), LinkError> {
         match self {
             ServoBus::V1(b) => {
-                for (k, &(_, p)) in gains.iter().enumerate() {
-                    scratch[k] = p;
-                }
-                let entries = gains.iter().enumerate().map(|(k, &(id, _))| (id, &scratch[k..k + 1]));
-                b.sync_write(P_GAIN_V1.address as u8, P_GAIN_V1.size, entries)?;
-            }
-            ServoBus::V2(b) => {
-                for (k, &(_, p)) in gains.iter().enumerate() {
-                    scratch[2 * k..2 * k + 2].copy_from_slice(&p2_position_p_gain(p).to_le_bytes());
+                for (k, g) in gains.iter().enumerate() {
+                    scratch[3 * k..3 * k + 3].copy_from_slice(&[g.d, g.i, g.p]);
                 }
                 let entries = gains
                     .iter()
                     .enumerate()
-                    .map(|(k, &(id, _))| (id, &scratch[2 * k..2 * k + 2]));
+                    .map(|(k, g)| (g.id, &scratch[3 * k..3 * k + 3]));
+                b.sync_write(D_GAIN_V1.address as u8, 3, entries)?;
+            }
+            ServoBus::V2(b) => {
+                for (k, g) in gains.iter().enumerate() {
+                    scratch[2 * k..2 * k + 2].copy_from_slice(&p2_position_p_gain(g.p).to_le_bytes());
+                }
+                let entries = gains
+                    .iter()
+                    .enumerate()
+                    .map(|(k, g)| (g.id, &scratch[2 * k..2 * k + 2]));
                 b.sync_write(POSITION_P_GAIN_V2.address, u16::from(POSITION_P_GAIN_V2.size), entries)?;
             }
         }
         Ok(())
     }
+}
+
+/// One MX-64's position-controller gains for [`ServoBus::write_position_gains`], 1.0 units.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PidWrite {
+    /// Servo ID.
+    pub id: u8,
+    /// P gain (address 28).
+    pub p: u8,
+    /// I gain (address 27).
+    pub i: u8,
+    /// D gain (address 26).
+    pub d: u8,
 }
 
 /// The Protocol 2.0 Position P Gain of a 1.0 P gain: 16 x P (2.0 KPP = P2 / 128, 1.0
@@ -317,6 +334,8 @@ pub const fn p2_position_p_gain(p: u8) -> u16 {
     16 * p as u16
 }
 
+/// D Gain of the MX-64 on 1.0 (address 26, 1 byte; I at 27 and P at 28 follow).
+pub const D_GAIN_V1: Register = crate::dynamixel::table::mx64_v1::D_GAIN;
 /// P Gain of the MX-64 on 1.0 (address 28, 1 byte).
 pub const P_GAIN_V1: Register = crate::dynamixel::table::mx64_v1::P_GAIN;
 /// Position P Gain of the MX-64 on 2.0 (address 84, 2 bytes).
@@ -369,14 +388,21 @@ mod tests {
     }
 
     #[test]
-    fn p1_p_gain_sync_write_bytes() {
+    fn p1_pid_gain_sync_write_bytes() {
         let mut b = bus(Protocol::V1);
         let mut scratch = [0u8; 8];
-        b.write_p_gains(&[(13, 200)], &mut scratch).unwrap();
-        // FF FF | ID FE (broadcast) | LEN = 2 + 2 + 1 * (1 + 1) = 6 | SYNC_WRITE 0x83 |
-        // address 28 (0x1C), data length 1 | servo 13 (0x0D): P 200 (0xC8) | checksum
-        // !(FE + 06 + 83 + 1C + 01 + 0D + C8) = !0x279 -> !0x79 = 0x86.
-        let want = [0xFF, 0xFF, 0xFE, 0x06, 0x83, 0x1C, 0x01, 0x0D, 0xC8, 0x86];
+        let g = PidWrite {
+            id: 13,
+            p: 200,
+            i: 0,
+            d: 128,
+        };
+        b.write_position_gains(&[g], &mut scratch).unwrap();
+        // FF FF | ID FE (broadcast) | LEN = 4 + 1 * (3 + 1) = 8 | SYNC_WRITE 0x83 |
+        // address 26 (0x1A), data length 3 | servo 13 (0x0D): D 128 (0x80), I 0, P 200
+        // (0xC8) | checksum !(FE + 08 + 83 + 1A + 03 + 0D + 80 + 00 + C8) = !0x2FB -> !0xFB
+        // = 0x04.
+        let want = [0xFF, 0xFF, 0xFE, 0x08, 0x83, 0x1A, 0x03, 0x0D, 0x80, 0x00, 0xC8, 0x04];
         assert_eq!(b.into_inner().0, want);
     }
 
@@ -384,7 +410,13 @@ mod tests {
     fn p2_position_p_gain_sync_write_bytes() {
         let mut b = bus(Protocol::V2);
         let mut scratch = [0u8; 8];
-        b.write_p_gains(&[(13, 200)], &mut scratch).unwrap();
+        let g = PidWrite {
+            id: 13,
+            p: 200,
+            i: 0,
+            d: 0,
+        };
+        b.write_position_gains(&[g], &mut scratch).unwrap();
         // 16 x 200 = 3200 = 0x0C80. FF FF FD 00 | ID FE | LEN 0x000A (instruction + 4 +
         // 1 + 2 + CRC 2 = 10) | SYNC_WRITE 0x83 | address 84 = 54 00 | data length 02 00 |
         // servo 13 (0x0D): 80 0C | CRC-16 (poly 0x8005, init 0, no reflection) of the 15

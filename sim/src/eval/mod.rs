@@ -161,8 +161,8 @@ impl Robot for Recording<'_> {
         self.robot.enable(on)
     }
 
-    fn write_gains(&mut self, p_gain: &[u8; marta_config::JOINT_COUNT]) -> Result<(), SimError> {
-        self.robot.write_gains(p_gain)
+    fn write_gains(&mut self, gains: &marta_runtime::gains::PositionGains) -> Result<(), SimError> {
+        self.robot.write_gains(gains)
     }
 
     fn now_ns(&self) -> u64 {

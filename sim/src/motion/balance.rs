@@ -71,6 +71,12 @@ use super::MotionError;
 use crate::model::{BodyGroup, RobotModel, Shape, PAD_HALF_SIDE_M};
 use crate::robot::BALL_RADIUS_M;
 
+/// The D gain of every MX servo through a balanced kick's clip (1.0 register units, Kd = D
+/// x 4 / 1000 PWM counts per tick/s). Measured open-loop on 6_freekick, 50 seeds, with D
+/// on every MX-64 at all times: D = 0 54 % upright, 64 76 %, 128 84 %; in the clip only
+/// (this schedule) 80 %.
+pub const KICK_D_GAIN: u8 = 128;
+
 /// Margin of the CoM's ground projection inside the support pads' rectangle, m.
 pub const COM_MARGIN_M: f64 = 0.012;
 /// Joint speeds are kept under this fraction of each servo's no-load speed (the
@@ -1291,11 +1297,14 @@ fn strike_offset(rig: &Rig, toe: &Point3<f64>) -> Vector3<f64> {
 /// The gain profile of a balanced kick: every MX servo (the support leg's first: at
 /// P = 64 a leg is less stiff than gravity, issue 10) at [`MAX_P_GAIN`] from the start
 /// of the weight shift; from `landing_s` (the set-down's straight descent) the kicking
-/// leg back at its configured gains, so that the foot meets the ground compliant instead
+/// leg back at its configured P, so that the foot meets the ground compliant instead
 /// of pushing the body over the support foot's edge (measured open-loop: at P = 254 the
 /// landing foot lifts the robot's kicking side and it rolls out over the support foot in
-/// the shift back); every servo at its configured gains from `relax_s` on (both feet down,
-/// the CoM back over the stance).
+/// the shift back); every servo at its configured P from `relax_s` on (both feet down,
+/// the CoM back over the stance). Through the whole clip every MX servo runs with D =
+/// [`KICK_D_GAIN`]: the strike starts a sideways sway of the stiff robot (period ~1 s)
+/// that back-EMF alone (D = 0) damps at a ratio of ~0.05, and it grows until the support
+/// foot rolls out.
 pub fn kick_gains(cfg: &RobotConfig, model: &RobotModel, landing_s: f64, relax_s: f64) -> GainProfile {
     let base = configured_p_gains(cfg);
     let mut stiff = base;
@@ -1308,22 +1317,26 @@ pub fn kick_gains(cfg: &RobotConfig, model: &RobotModel, landing_s: f64, relax_s
             landing[j.order] = base[j.order];
         }
     }
+    let damped = Some(base.map(|p| if p == 0 { 0 } else { KICK_D_GAIN }));
     let mut phases = vec![GainPhase {
         name: "kick_stiff".into(),
         from_s: 0.0,
         p_gain: stiff,
+        d_gain: damped,
     }];
     if landing_s < relax_s {
         phases.push(GainPhase {
             name: "landing".into(),
             from_s: landing_s,
             p_gain: landing,
+            d_gain: damped,
         });
     }
     phases.push(GainPhase {
         name: "both_feet_down".into(),
         from_s: relax_s,
         p_gain: base,
+        d_gain: damped,
     });
     GainProfile { phases }
 }

@@ -342,6 +342,10 @@ impl VirtualServo {
                 // 1.0 units; 2.0's KPP = P2 / 128 is 1.0's P / 8 at P = P2 / 16, rounded,
                 // saturating at 255).
                 "P Gain" => world.command(|c| c.p_gain[self.joint] = Some(v.clamp(0, 255) as u8)),
+                // The 1.0 D gain (Kd = D x 4 / 1000). 2.0's Position D Gain has no stated
+                // relation to it, so the simulated servo does not model a write of that one
+                // (the host driver never sends it).
+                "D Gain" => world.command(|c| c.d_gain[self.joint] = Some(v.clamp(0, 255) as u8)),
                 "Position P Gain" => {
                     let p = ((v as f64) / 16.0).round().clamp(0.0, 255.0) as u8;
                     world.command(|c| c.p_gain[self.joint] = Some(p))

@@ -62,6 +62,8 @@ pub struct Snapshot {
     pub failed: bool,
     /// The P gain each simulated servo runs with (1.0 register units; 0: none, AX-12).
     pub p_gain: [u8; JOINT_COUNT],
+    /// The D gain each simulated servo runs with (1.0 register units; 0: none, AX-12).
+    pub d_gain: [u8; JOINT_COUNT],
 }
 
 /// The live view's upright: tilt below this, deg (a coarse check of the streamed state; an
@@ -90,6 +92,8 @@ pub struct Commands {
     pub torque_limit: [f64; JOINT_COUNT],
     /// P gain per joint (1.0 register units), when one was written since the last step.
     pub p_gain: [Option<u8>; JOINT_COUNT],
+    /// D gain per joint (1.0 register units), when one was written since the last step.
+    pub d_gain: [Option<u8>; JOINT_COUNT],
 }
 
 /// The state shared between the physics thread and the devices.
@@ -133,6 +137,10 @@ fn p_gains(robot: &SimRobot) -> [u8; JOINT_COUNT] {
     std::array::from_fn(|j| robot.servo(j).p_gain().unwrap_or(0))
 }
 
+fn d_gains(robot: &SimRobot) -> [u8; JOINT_COUNT] {
+    std::array::from_fn(|j| robot.servo(j).d_gain().unwrap_or(0))
+}
+
 fn chest_height(robot: &SimRobot) -> f64 {
     let (link, mount) = robot.model().imu;
     (robot.link_pose(link) * Point3::from(mount.translation.vector)).z
@@ -163,12 +171,14 @@ impl World {
             steps: 0,
             failed: false,
             p_gain: p_gains(&robot),
+            d_gain: d_gains(&robot),
         };
         let commands = Commands {
             goal_rad: [None; JOINT_COUNT],
             torque_on: [false; JOINT_COUNT],
             torque_limit: [1.0; JOINT_COUNT],
             p_gain: [None; JOINT_COUNT],
+            d_gain: [None; JOINT_COUNT],
         };
         let shared = Arc::new(Shared {
             snapshot: Mutex::new(snapshot),
@@ -227,6 +237,7 @@ fn run(mut robot: SimRobot, shared: &Shared) {
             let copy = *c;
             c.goal_rad = [None; JOINT_COUNT];
             c.p_gain = [None; JOINT_COUNT];
+            c.d_gain = [None; JOINT_COUNT];
             copy
         };
         for (j, seen) in ever_on.iter_mut().enumerate() {
@@ -237,6 +248,9 @@ fn run(mut robot: SimRobot, shared: &Shared) {
             if let Some(p) = c.p_gain[j] {
                 // false on an AX-12 (no P gain): its devices never send one.
                 s.set_p_gain(p);
+            }
+            if let Some(d) = c.d_gain[j] {
+                s.set_d_gain(d);
             }
             s.torque_on = c.torque_on[j];
             s.torque_limit = c.torque_limit[j].clamp(0.0, 1.0);
@@ -285,6 +299,7 @@ fn run(mut robot: SimRobot, shared: &Shared) {
             s.steps = robot.physics_steps();
             s.failed = failed;
             s.p_gain = p_gains(&robot);
+            s.d_gain = d_gains(&robot);
         }
         // To the next step (or a short nap while held).
         match origin {
