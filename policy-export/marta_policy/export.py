@@ -11,7 +11,11 @@ Accepted inputs:
   default trainer (:mod:`marta_policy.fastsac`), or the ``.zip`` of ``--trainer sb3``;
 * a plain torch actor: a pickled ``nn.Module`` mapping obs to ``a``, or an rlkit-style
   ``TanhGaussianPolicy`` state dict (``fcs.N.weight/bias``, ``last_fc.weight/bias``),
-  given with ``--torch-actor``.
+  given with ``--torch-actor``;
+* none: ``--prior-only [--reference REF] [--rate HZ]`` writes the actor whose action is the
+  reference prior alone (:mod:`marta_policy.reference`: the reference's open-loop servo goals
+  with the gravity feed-forward, as ``marta motion replay`` plays them), i.e. a residual
+  policy's zero residual: the baseline SAC starts from, evaluated through the deployed cycle.
 
 Parity: torch, onnxruntime and the Rust runtime (``marta policy infer``) on the same
 observations (rollouts of the simulator plus random ones); the maximum absolute
@@ -48,6 +52,7 @@ import argparse
 import json
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +80,10 @@ class PriorModule(nn.Module):
     def forward(self, obs: th.Tensor) -> th.Tensor:
         s = obs[:, self.offset]
         c = obs[:, self.offset + 1]
-        return fourier_features(s, c, self.harmonics, xp=th) @ self.coef
+        with warnings.catch_warnings():
+            # The doubling's picks are constant indices: constants in the trace are what is meant.
+            warnings.simplefilter("ignore", th.jit.TracerWarning)
+            return fourier_features(s, c, self.harmonics, xp=th) @ self.coef
 
 
 class DeterministicActor(nn.Module):
@@ -128,8 +136,34 @@ def training_metadata(model: Path) -> dict:
     return json.loads(metas[0].read_text()) if metas else {}
 
 
+def prior_only_actor(reference: Path, rate: float, config: Path) -> tuple[DeterministicActor, dict]:
+    """``--prior-only``: the actor whose action is the reference prior alone (a residual of
+    0): the reference's open-loop servo goals played through the policy contract and the
+    deployed cycle, episodes as training's (neutral start, one pass, a 2 s stand). The
+    baseline a residual policy starts from, and a kick that needs no training."""
+    stand = 2.0
+    contract = Contract.query(rate, reference, config, "neutral", stand)
+    prior = ReferencePrior.fit(reference, contract, config=config)
+    body = nn.Linear(contract.obs_size, contract.action_size)
+    nn.init.zeros_(body.weight)
+    nn.init.zeros_(body.bias)
+    train = {
+        "trainer": "none: the reference prior alone (marta-export --prior-only)",
+        "rate_hz": rate,
+        "reference": str(reference),
+        "start_pose": "neutral",
+        "episode": {"one_pass_then_stand_s": stand},
+        "residual_scale": 0.0,
+        "prior": prior.to_dict(),
+        "contract": contract.metadata,
+    }
+    return DeterministicActor(body, prior, 0.0).eval(), train
+
+
 def load_actor(args) -> tuple[DeterministicActor, dict]:
     """The deterministic actor and what is known of its training."""
+    if getattr(args, "prior_only", False):
+        return prior_only_actor(args.reference or DEFAULT_REFERENCE, args.rate or 25.0, args.config)
     if args.model and Path(args.model).suffix == ".pt":
         from . import fastsac
 
@@ -396,6 +430,8 @@ def main(argv: list[str] | None = None) -> int:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--model", type=Path, help="a marta-train checkpoint: model.pt (or .zip of --trainer sb3)")
     src.add_argument("--torch-actor", type=Path, help="torch nn.Module or rlkit TanhGaussianPolicy state dict")
+    src.add_argument("--prior-only", action="store_true",
+                     help="no trained actor: the reference prior alone (the open-loop servo goals of --reference, at --rate or 25 Hz)")
     src.add_argument("--check", type=Path, help="re-check an exported .onnx (onnxruntime vs Rust, contract)")
     src.add_argument("--restamp", type=Path, help="upgrade a contract version 1 .onnx to the current contract")
     p.add_argument("--out", type=Path, help="the .onnx file to write (not with --check)")
@@ -421,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error("--check reads a file; --out is for --model or --torch-actor")
         return check_file(args)
     if args.out is None:
-        p.error("--out is required with --model or --torch-actor")
+        p.error("--out is required with --model, --torch-actor or --prior-only")
 
     actor, train = load_actor(args)
     rate = args.rate or train.get("rate_hz")
@@ -437,11 +473,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"marta-export: {e}", file=sys.stderr)
         return 2
     extra = {
-        "marta.export.source": str(args.model or args.torch_actor),
+        "marta.export.source": str(args.model or args.torch_actor or f"prior of {reference}"),
         "marta.export.trainer": train.get("trainer", train.get("source", "unknown")),
         "marta.export.preset": str(train.get("preset", "")),
         "marta.export.residual_scale": str(actor.residual_scale),
     }
+    if actor.prior is not None:
+        pr = train["prior"]
+        extra["marta.export.prior"] = (
+            f"Fourier series of the phase, {pr['harmonics']} harmonics, fitted to the reference's "
+            f"{'servo goals (angles + gravity feed-forward)' if pr.get('feed_forward') else 'bare angles'}")
     export_onnx(actor, contract, args.out, extra)
     report = {"onnx": str(args.out), "rate_hz": rate, "residual": actor.prior is not None}
     ok = True

@@ -314,7 +314,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("runs/kick"))
     p.add_argument("--residual-scale", type=float, default=0.3,
-                   help="residual actions around the reference angles, this fraction of each half range (0: absolute actions)")
+                   help="residual actions around the reference's servo goals, this fraction of each half range (0: absolute actions)")
+    p.add_argument("--no-feed-forward", action="store_true",
+                   help="fit the residual prior to the bare reference angles (the policies before the gravity feed-forward)")
+    p.add_argument("--prior-harmonics", type=int, default=None,
+                   help="harmonics of the residual prior (default: the fewest within 1.5 deg of the goals, from 12 doubling)")
     p.add_argument("--timeout", type=float, default=20.0, help="episode timeout, s")
     p.add_argument("--stand-after", type=float, default=2.0,
                    help="the deployed kick's episode: one pass over the clip, then this many seconds of standing in "
@@ -380,7 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     start_pose = "neutral" if args.neutral_start > 0 else "clip"
     contract = Contract.query(rate, args.reference, args.config, start_pose,
                               None if args.loop_clip else args.stand_after)
-    prior = ReferencePrior.fit(args.reference, contract) if args.residual_scale > 0 else None
+    prior = (ReferencePrior.fit(args.reference, contract, args.prior_harmonics, not args.no_feed_forward, args.config)
+             if args.residual_scale > 0 else None)
     venv.prior, venv.residual_scale = prior, args.residual_scale
     meta = {
         "trainer": "stable-baselines3 SAC (marta-train)",
@@ -401,7 +406,9 @@ def main(argv: list[str] | None = None) -> int:
         "contract": contract.metadata,
     }
     if prior:
-        print(f"reference prior: {prior.harmonics} harmonics, fit RMS {prior.fit_rmse:.4f}, max {prior.fit_max:.4f} (action units)")
+        print(f"reference prior: {prior.harmonics} harmonics, fit to the {'servo goals (gravity feed-forward)' if prior.feed_forward else 'bare angles'}, "
+              f"RMS {prior.fit_rmse:.4f}, max {prior.fit_max:.4f} (action units), {prior.fit_inner_max_deg:.2f} deg inside the clip, "
+              f"{prior.fit_max_deg:.2f} deg with its ends")
     if args.trainer == "sb3":
         from .train_sb3 import train_sb3
 

@@ -40,7 +40,9 @@
 //! the configured gains of `marta.toml`, which is what every earlier policy was trained
 //! and run with, so no existing file changes meaning. A file with the key is checked
 //! against the robot on load ([`Contract::differences`]) and its schedule is what the
-//! deployed loop writes to the servos.
+//! deployed loop writes to the servos. Its phases' D gains (`d_gain`) came later the same
+//! way: a phase without them means the configured D, so no schedule written before changes
+//! meaning either.
 
 // Safety comparisons are written `!(x <= limit)` so that NaN fails them (DESIGN §7): the
 // negation is the point, not a readability slip.
@@ -440,7 +442,7 @@ pub struct Contract {
     pub clip_duration_s: f64,
     /// Joint goal positions (rad) the loop ramps to before the policy starts.
     pub start_pose_rad: Vec<f64>,
-    /// The servo P gain schedule over the clip the policy was trained with (and the loop
+    /// The servo P (and D) gain schedule over the clip the policy was trained with (and the loop
     /// writes); `None` (no key in the file): the configured gains. The robot's own
     /// contract ([`Contract::for_robot`]) states its configured gains here, against which
     /// a policy's schedule is checked.

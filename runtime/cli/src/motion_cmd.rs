@@ -6,6 +6,7 @@
 //!                       [--procedure 1|2] [--scale leg|none|<factor>] [--pelvis-travel 0.5|none]
 //!                       [--mirror auto|never|always] [--fps 25] [--skeleton humanoid3d.txt] --out ref.json
 //! marta motion plot     --ref ref.json --out plot.png
+//! marta motion goals    --ref ref.json [--rate 100] [--out goals.json [--json]]
 //! marta motion replay   --ref ref.json [--episodes 50] [--seed 0] [--threads 2] [--json]
 //!                       (open-loop through the servo model; --kinematic [--seconds S] [--dt 0.01]
 //!                       teleports the robot through the reference instead)
@@ -38,6 +39,10 @@ pub enum MotionCommand {
     /// episodes (ramp, clip, ramp back, 2 s hold) and report upright, hit, ball travel,
     /// pose RMSE and the CoM margin; `--kinematic` teleports the robot instead.
     Replay(ReplayArgs),
+    /// The open-loop servo goals of a reference (its angles with the gravity feed-forward
+    /// at its gain profile), sampled at a fixed rate, as JSON: what the replay writes and
+    /// what a residual policy's action prior is fitted to.
+    Goals(GoalsArgs),
     /// GIF of one open-loop replay in the simulator (side and top view) next to the
     /// clip's human skeleton.
     Animate(crate::motion_anim::AnimateArgs),
@@ -178,12 +183,34 @@ pub struct ReplayArgs {
     trace: bool,
 }
 
+/// `marta motion goals`
+#[derive(Debug, Args)]
+pub struct GoalsArgs {
+    /// The robot configuration.
+    #[arg(long, default_value_os_t = crate::paths::default_config())]
+    config: PathBuf,
+    /// The reference motion.
+    #[arg(long = "ref")]
+    reference: PathBuf,
+    /// Samples per second, in [1, 1000].
+    #[arg(long, default_value_t = 100.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(1.0, 1000.0))]
+    rate: f64,
+    /// Write the goals' JSON here instead of stdout.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// With `--out`: print what was written as JSON (without `--out` the goals themselves
+    /// are the JSON on stdout).
+    #[arg(long)]
+    json: bool,
+}
+
 /// Run a `marta motion` command.
 pub fn run(cmd: MotionCommand) -> anyhow::Result<()> {
     match cmd {
         MotionCommand::Retarget(a) => retarget(a),
         MotionCommand::Plot(a) => plot(&a),
         MotionCommand::Replay(a) => replay(a),
+        MotionCommand::Goals(a) => goals(&a),
         MotionCommand::Animate(a) => crate::motion_anim::animate(&a),
         MotionCommand::FromVideo(a) => crate::from_video_cmd::run(a),
     }
@@ -392,6 +419,40 @@ fn replay(a: ReplayArgs) -> anyhow::Result<()> {
             rep.max_ankle_error_vs_fk_m[0],
             rep.max_ankle_error_vs_fk_m[1],
             rep.max_joint_readback_error_rad
+        );
+    }
+    Ok(())
+}
+
+fn goals(a: &GoalsArgs) -> anyhow::Result<()> {
+    let cfg = load_config(&a.config)?;
+    let r = ReferenceMotion::load_checked(&a.reference, &cfg)?;
+    let g = motion::replay::servo_goals(&r, &cfg, a.rate)?;
+    let text = serde_json::to_string(&g)?;
+    let Some(p) = &a.out else {
+        println!("{text}");
+        return Ok(());
+    };
+    std::fs::write(p, text + "\n").map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display()))?;
+    if a.json {
+        let summary = serde_json::json!({
+            "out": p.display().to_string(),
+            "clip": g.clip,
+            "samples": g.t_s.len(),
+            "rate_hz": g.rate_hz,
+            "duration_s": g.duration_s,
+            "max_offset_rad": g.max_offset_rad,
+        });
+        println!("{summary}");
+    } else {
+        println!(
+            "{}: {} goals of clip \"{}\" at {} Hz over {:.2} s; feed-forward up to {:.2} deg",
+            p.display(),
+            g.t_s.len(),
+            g.clip,
+            g.rate_hz,
+            g.duration_s,
+            g.max_offset_rad.to_degrees()
         );
     }
     Ok(())

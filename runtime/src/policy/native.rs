@@ -2,7 +2,7 @@
 //! a list of operations over one preallocated `f32` arena.
 //!
 //! It covers what policy exporters write for one observation: dense layers (`Gemm`, or
-//! `MatMul` by a weight), activations (`Relu`, `Tanh`, `Sigmoid`), element-wise
+//! `MatMul` by a weight), activations (`Relu`, `Tanh`, `Sigmoid`, and `Sqrt`), element-wise
 //! arithmetic with broadcasting of scalars (`Add`, `Sub`, `Mul`, `Div`), `Clip`,
 //! `Gather` of constant indices, `Concat`, the shape-only ops (`Identity`, `Unsqueeze`,
 //! `Squeeze`, `Reshape`, `Flatten`, which alias their input), and constants (`Constant`,
@@ -48,6 +48,7 @@ enum Unary {
     Relu,
     Tanh,
     Sigmoid,
+    Sqrt,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -399,12 +400,13 @@ impl<'g> Builder<'g> {
                 let shape = vec![x.shape[..a].iter().product(), x.shape[a..].iter().product()];
                 self.alias(out, &src, &x, shape, chain)
             }
-            "Relu" | "Tanh" | "Sigmoid" => {
+            "Relu" | "Tanh" | "Sigmoid" | "Sqrt" => {
                 let src = input(0)?;
                 let x = self.val(&src)?;
                 let f = match n.op_type.as_str() {
                     "Relu" => Unary::Relu,
                     "Tanh" => Unary::Tanh,
+                    "Sqrt" => Unary::Sqrt,
                     _ => Unary::Sigmoid,
                 };
                 let y = self.output(out, x.shape.clone(), chain)?;
@@ -717,6 +719,8 @@ impl NativeGraph {
                             .for_each(|(o, v)| *o = if v.is_nan() { *v } else { v.max(0.0) }),
                         Unary::Tanh => y.iter_mut().zip(x).for_each(|(o, v)| *o = v.tanh()),
                         Unary::Sigmoid => y.iter_mut().zip(x).for_each(|(o, v)| *o = 1.0 / (1.0 + (-v).exp())),
+                        // NaN below 0, as in onnxruntime.
+                        Unary::Sqrt => y.iter_mut().zip(x).for_each(|(o, v)| *o = v.sqrt()),
                     }
                 }
                 Op::Binary { a, b, n, f, .. } => {
@@ -943,7 +947,7 @@ mod tests {
             ],
             ..Default::default()
         };
-        for op in ["Relu", "Tanh", "Sigmoid"] {
+        for op in ["Relu", "Tanh", "Sigmoid", "Sqrt"] {
             let mut g = NativeGraph::compile(&graph(op)).expect(op);
             let mut x = [0.5f32; OBS_SIZE];
             x[3] = f32::NAN;
@@ -951,7 +955,13 @@ mod tests {
             let mut y = [0.0; ACTION_SIZE];
             g.run(&x, &mut y);
             assert!(y[3].is_nan(), "{op}(NaN) = {}", y[3]);
-            assert!(y[4].is_finite() && y[0].is_finite(), "{op}");
+            assert!(y[0].is_finite(), "{op}");
+            if op == "Sqrt" {
+                assert_eq!(y[0], 0.5f32.sqrt());
+                assert!(y[4].is_nan(), "Sqrt(-1) is NaN, as in onnxruntime");
+            } else {
+                assert!(y[4].is_finite(), "{op}");
+            }
         }
     }
 }

@@ -11,6 +11,7 @@
 use std::sync::Arc;
 
 use marta_config::config::RobotConfig;
+use marta_runtime::gains::GainProfile;
 use marta_runtime::safety::min_jerk;
 use serde::Serialize;
 
@@ -260,14 +261,9 @@ pub fn open_loop_episode_with(
     robot.reset_to(seed, &root, &q0);
     robot.enable(true).map_err(sim_err)?;
     let profile = reference.gain_profile(cfg);
-    let configured = marta_runtime::gains::configured_p_gains(cfg);
-    let set_gains = |robot: &mut SimRobot, p: &[u8; JOINT_COUNT]| {
-        for (j, &g) in p.iter().enumerate() {
-            if g != 0 {
-                robot.servo_mut(j).set_p_gain(g);
-            }
-        }
-    };
+    // The deployed loop's and the training environment's mechanism: the phase in force at
+    // each clip time, the configured gains outside the clip, written on a change.
+    let mut gains = marta_runtime::gains::GainWriter::new(profile.clone(), cfg);
     let period_ns = (OPEN_LOOP_PERIOD_S * 1e9).round() as u64;
     let d = reference.duration_s();
     let first = reference.sample(0.0).q;
@@ -279,7 +275,6 @@ pub fn open_loop_episode_with(
     let start = probe.snapshot(&robot);
     let ball0 = start.ball.unwrap_or_default();
     let (mut hit, mut sq, mut nq, mut max_tilt) = (false, 0.0, 0usize, 0.0_f64);
-    let mut phase_now: Option<usize> = None;
     let mut tilted_at = None;
     for k in 0..=total {
         let target: [f64; JOINT_COUNT] = if k <= n_ramp {
@@ -287,19 +282,10 @@ pub fn open_loop_episode_with(
             std::array::from_fn(|j| q0[j] + (first[j] - q0[j]) * s)
         } else if k <= n_ramp + n_clip {
             let t = ((k - n_ramp) as f64 * OPEN_LOOP_PERIOD_S).min(d);
-            // Gains of the phase in force at t.
-            let idx = profile.phases.iter().rposition(|p| t >= p.from_s).unwrap_or(0);
-            if phase_now != Some(idx) {
-                set_gains(&mut robot, &profile.phases[idx].p_gain);
-                phase_now = Some(idx);
-            }
-            let smp = reference.sample(t.min(d - 1e-9));
-            gravity_feed_forward(model, cfg, &smp.root, &smp.q, &profile.phases[idx].p_gain)
+            gains.apply(&mut robot, Some(t)).map_err(sim_err)?;
+            servo_goal_at(model, cfg, reference, &profile, t)
         } else {
-            if phase_now.is_some() {
-                set_gains(&mut robot, &configured);
-                phase_now = None;
-            }
+            gains.apply(&mut robot, None).map_err(sim_err)?;
             let s = min_jerk((k - n_ramp - n_clip) as f64 / n_ramp as f64);
             std::array::from_fn(|j| last[j] + (neutral[j] - last[j]) * s)
         };
@@ -623,6 +609,76 @@ pub fn static_joint_torques(
         out[spec.order] = tau.dot(&axis);
     }
     out
+}
+
+/// The open-loop servo goal at clip time `t_s` (clamped into the clip): the reference's
+/// angles there with the [`gravity_feed_forward`] at the P gains of `profile`'s phase in
+/// force. What the open-loop replay writes inside the clip, and what the action prior of a
+/// residual policy is fitted to (`marta motion goals`), so that a policy's zero residual
+/// plays the replay's goals.
+pub fn servo_goal_at(
+    model: &crate::model::RobotModel,
+    cfg: &RobotConfig,
+    reference: &ReferenceMotion,
+    profile: &GainProfile,
+    t_s: f64,
+) -> [f64; marta_config::JOINT_COUNT] {
+    let d = reference.duration_s();
+    let t = t_s.clamp(0.0, d);
+    let smp = reference.sample(t.min(d - 1e-9));
+    gravity_feed_forward(model, cfg, &smp.root, &smp.q, &profile.at(t).p_gain)
+}
+
+/// The open-loop servo goals of a clip ([`servo_goal_at`]) sampled at a fixed rate.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ServoGoals {
+    /// Clip id.
+    pub clip: String,
+    /// Samples per second.
+    pub rate_hz: f64,
+    /// The clip's length, s (the last sample is at this time).
+    pub duration_s: f64,
+    /// How the goals were made from the reference's angles.
+    pub method: &'static str,
+    /// Sample times, s, from 0 to `duration_s`.
+    pub t_s: Vec<f64>,
+    /// The goal per sample, rad, joint order.
+    pub goal_rad: Vec<[f64; marta_config::JOINT_COUNT]>,
+    /// Largest |goal - reference angle| over the samples, rad (the feed-forward's size).
+    pub max_offset_rad: f64,
+}
+
+/// [`servo_goal_at`] every `1 / rate_hz` s over the clip, its end included.
+pub fn servo_goals(reference: &ReferenceMotion, cfg: &RobotConfig, rate_hz: f64) -> Result<ServoGoals, MotionError> {
+    reference.check_robot(cfg)?;
+    if !(rate_hz.is_finite() && rate_hz > 0.0) {
+        return Err(MotionError::format(
+            "goals",
+            format!("the rate must be positive, not {rate_hz}"),
+        ));
+    }
+    let model = crate::model::RobotModel::new(cfg).map_err(|e| MotionError::Model(e.to_string()))?;
+    let profile = reference.gain_profile(cfg);
+    let d = reference.duration_s();
+    let n = (d * rate_hz).ceil().max(1.0) as usize;
+    let (mut t_s, mut goal_rad, mut max_offset) = (Vec::with_capacity(n + 1), Vec::with_capacity(n + 1), 0.0_f64);
+    for k in 0..=n {
+        let t = (k as f64 / rate_hz).min(d);
+        let g = servo_goal_at(&model, cfg, reference, &profile, t);
+        let q = reference.sample(t.min(d - 1e-9)).q;
+        max_offset = g.iter().zip(&q).fold(max_offset, |m, (a, b)| m.max((a - b).abs()));
+        t_s.push(t);
+        goal_rad.push(g);
+    }
+    Ok(ServoGoals {
+        clip: reference.meta.clip_id.clone(),
+        rate_hz,
+        duration_s: d,
+        method: "reference angles + gravity feed-forward (q + tau_gravity / K_servo at the gain profile's P)",
+        t_s,
+        goal_rad,
+        max_offset_rad: max_offset,
+    })
 }
 
 /// Feed-forward for position servos (open loop): the goal that makes a P-controlled servo
