@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{ensure, Context};
+use anyhow::{bail, ensure, Context};
 use clap::Args;
 use marta_runtime::control::{LoopConfig, StandPose};
 use marta_runtime::recorder::{LogHeader, Record, Recorder};
@@ -41,8 +41,9 @@ pub struct EvalArgs {
     #[arg(long, default_value_os_t = crate::paths::default_config())]
     pub config: PathBuf,
     /// The reference motion the policy imitates (ball position, pose and ankle errors).
-    #[arg(long, default_value_os_t = default_reference_path())]
-    pub reference: PathBuf,
+    /// Default: the shipped reference (`sim/data/motion/*_ref.json`) of the policy's clip.
+    #[arg(long)]
+    pub reference: Option<PathBuf>,
     /// Episodes, in [1, 100000].
     #[arg(long, default_value_t = 50, allow_hyphen_values = true, value_parser = crate::args::int_in(1usize, 100_000))]
     pub episodes: usize,
@@ -109,9 +110,46 @@ pub struct EvalArgs {
     pub randomize: bool,
 }
 
-/// The shipped reference motion (the DeepMimic kick retargeted to Marta).
+/// The shipped reference motion of the policies before the video reference (the DeepMimic
+/// kick retargeted to Marta), also the reference of a policy that names no clip.
 pub fn default_reference_path() -> PathBuf {
     crate::paths::in_checkout("sim/data/motion/kick_ref.json")
+}
+
+/// The shipped reference motion (`sim/data/motion/*_ref.json`) whose clip id is `clip`
+/// (`""`, a policy without a clip: [`default_reference_path`]), with its path. An error names
+/// the clip and the folder when none is.
+pub fn shipped_reference_for(clip: &str) -> anyhow::Result<(PathBuf, ReferenceMotion)> {
+    let default = default_reference_path();
+    if clip.is_empty() {
+        return Ok((default.clone(), load_reference(&default)?));
+    }
+    let dir = default.parent().map(Path::to_path_buf).unwrap_or_default();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("cannot list the shipped reference motions in {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.ends_with("_ref.json"))
+        })
+        .collect();
+    files.sort();
+    for f in files {
+        if let Ok(r) = ReferenceMotion::load(&f) {
+            if r.meta.clip_id == clip {
+                return Ok((f, r));
+            }
+        }
+    }
+    bail!(
+        "the policy imitates clip \"{clip}\", and no shipped reference motion in {} is that clip (pass --reference)",
+        dir.display()
+    )
+}
+
+fn load_reference(path: &Path) -> anyhow::Result<ReferenceMotion> {
+    ReferenceMotion::load(path).with_context(|| format!("cannot load reference motion {}", path.display()))
 }
 
 /// The summary `marta eval --json` prints.
@@ -172,15 +210,16 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         expected,
         bytes,
     } = load_policy(&cfg, &a.policy, None)?;
-    let reference = ReferenceMotion::load(&a.reference)
-        .with_context(|| format!("cannot load reference motion {}", a.reference.display()))?;
-    reference
-        .check_robot(&cfg)
-        .with_context(|| format!("reference motion {}", a.reference.display()))?;
-
     let contract = policy.contract().clone();
     drop(policy);
-    if let Some(warning) = check_clip(&contract, &reference, &a.reference)? {
+    let (reference_path, reference) = match &a.reference {
+        Some(p) => (p.clone(), load_reference(p)?),
+        None => shipped_reference_for(&contract.reference_clip)?,
+    };
+    reference
+        .check_robot(&cfg)
+        .with_context(|| format!("reference motion {}", reference_path.display()))?;
+    if let Some(warning) = check_clip(&contract, &reference, &reference_path)? {
         if !a.json {
             eprintln!("warning: {warning}");
         }
@@ -226,7 +265,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let randomize = match (a.randomize, cfg.randomize) {
         (false, _) => None,
         (true, Some(r)) => Some(r),
-        (true, None) => anyhow::bail!(
+        (true, None) => bail!(
             "--randomize: {} has no [randomize] table (the ranges to draw from)",
             a.config.display()
         ),
@@ -291,6 +330,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
 
     let mut summary = summarise(
         &a,
+        &reference_path,
         rate,
         seconds,
         settle_s,
@@ -318,8 +358,10 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn summarise(
     a: &EvalArgs,
+    reference_path: &Path,
     rate: f64,
     seconds: f64,
     settle_s: f64,
@@ -329,7 +371,7 @@ fn summarise(
 ) -> EvalSummary {
     EvalSummary {
         policy: a.policy.display().to_string(),
-        reference: a.reference.display().to_string(),
+        reference: reference_path.display().to_string(),
         episodes: per_episode.len(),
         figures: aggregate(&per_episode),
         rate_hz: rate,
@@ -421,7 +463,7 @@ impl EvalRecording {
     fn into_videos(self) -> anyhow::Result<Vec<Rendered>> {
         let errors = self.errors.into_inner().unwrap_or_else(|p| p.into_inner());
         if let Some(e) = errors.first() {
-            anyhow::bail!("{e}");
+            bail!("{e}");
         }
         let mut w = self.written.into_inner().unwrap_or_else(|p| p.into_inner());
         w.sort_by_key(|(i, _)| *i);
@@ -799,4 +841,27 @@ fn per_run(
         .draw()?;
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reference_is_found_by_the_policys_clip() {
+        let (video, r) = shipped_reference_for("video-6_freekick").unwrap();
+        assert_eq!(r.meta.clip_id, "video-6_freekick");
+        assert!(
+            video.ends_with("sim/data/motion/6_freekick_ref.json"),
+            "{}",
+            video.display()
+        );
+        assert_eq!(
+            shipped_reference_for("deepmimic-kick").unwrap().0,
+            default_reference_path()
+        );
+        assert_eq!(shipped_reference_for("").unwrap().0, default_reference_path());
+        let e = shipped_reference_for("video-99_nothing").unwrap_err().to_string();
+        assert!(e.contains("\"video-99_nothing\"") && e.contains("--reference"), "{e}");
+    }
 }
