@@ -54,7 +54,10 @@ pub struct LoopConfig {
     pub period_ns: u64,
     /// Length of the whole run from its first cycle (ramp, kicks, recoveries, stands), ns;
     /// 0 runs until stopped (or, with `stand_after` false, until the last kick ends). The
-    /// hold after it is not counted.
+    /// hold after it is not counted. With a clip it never ends a kick that has begun: the
+    /// kick, its settle and its return to the stand pose are finished first (a robot on
+    /// one leg must not be left there to hold and lose torque; [`LoopConfig::planned_s`]
+    /// is what the kicks need). A signal still ends the run at once.
     pub duration_ns: u64,
     /// Kicks (each: ramp to the start pose, one pass over the clip; between two, a
     /// recovery to the neutral stance and a stand of `stand_s`). 0 counts as 1.
@@ -88,6 +91,21 @@ pub struct LoopConfig {
     /// The robot's clock is the wall clock (hardware, real-time simulation): period
     /// jitter is measured. In fast simulation it is not meaningful and not reported.
     pub wall_clock: bool,
+}
+
+impl LoopConfig {
+    /// The nominal length of the run's kicks, s: per kick its ramp, one pass over the clip,
+    /// its settle and its return, with `stand_s` between two kicks (ramps and returns the
+    /// rate limit stretches take longer). `None` for a policy without a clip (its kick
+    /// lasts until the run ends) or a run that ends with its kick (`stand_after` false).
+    pub fn planned_s(&self) -> Option<f64> {
+        if !(self.clip_duration_s > 0.0) || !self.stand_after {
+            return None;
+        }
+        let kicks = f64::from(self.kicks.max(1));
+        let kick = self.ramp_s + self.clip_duration_s + self.settle_s + self.recover_s;
+        Some(kicks * kick + (kicks - 1.0) * self.stand_s)
+    }
 }
 
 /// The pose a deployed kick returns to and stands in.
@@ -583,14 +601,17 @@ impl<'a> ControlLoop<'a> {
     }
 
     /// Before a cycle: whether the run must end now (a stop request, or the run's
-    /// duration reached), with `ended` set.
+    /// duration reached outside a kick that has begun, see [`LoopConfig::duration_ns`]),
+    /// with `ended` set.
     fn must_end(&mut self, stop: &AtomicBool) -> bool {
         if stop.load(Ordering::Relaxed) {
             self.ended = Some(EndedBy::Signal);
             return true;
         }
+        let in_kick = self.lc.clip_duration_s > 0.0
+            && matches!(self.lifecycle, Lifecycle::Kick | Lifecycle::Settle | Lifecycle::Recover);
         let total = self.lc.duration_ns.div_ceil(self.lc.period_ns);
-        if self.lc.duration_ns > 0 && self.k >= total {
+        if self.lc.duration_ns > 0 && self.k >= total && !in_kick {
             self.ended = Some(EndedBy::Completed);
             return true;
         }
@@ -982,6 +1003,8 @@ mod tests {
         dead_joint: Option<usize>,
         /// The IMU goes silent at this time, ns (stale, its last values kept).
         imu_dies_at_ns: Option<u64>,
+        /// A stop request (SIGINT) raised at this time, ns.
+        stop_at_ns: Option<(u64, std::sync::Arc<AtomicBool>)>,
     }
 
     impl Robot for Tape {
@@ -1023,6 +1046,11 @@ mod tests {
         }
         fn sleep_until_ns(&mut self, d: u64) -> Result<(), Never> {
             self.t_ns = self.t_ns.max(d);
+            if let Some((t, stop)) = &self.stop_at_ns {
+                if self.t_ns >= *t {
+                    stop.store(true, Ordering::Relaxed);
+                }
+            }
             Ok(())
         }
     }
@@ -1090,6 +1118,7 @@ mod tests {
             enables: Vec::new(),
             dead_joint: None,
             imu_dies_at_ns: None,
+            stop_at_ns: None,
         }
     }
 
@@ -1244,6 +1273,71 @@ mod tests {
         assert_eq!(kinds, [RAMP, KICK, HOLD]);
     }
 
+    /// Regression (issue 11, item 2): a `--seconds` that ran out inside the kick ended it
+    /// there (hold 0.5 s, torque off), leaving a robot on one leg to fall. A kick that has
+    /// begun is finished, settled and returned to the stand pose before the duration ends
+    /// the run: with 1.0 s for a 0.5 s ramp and a 1.5 s clip, the whole clip runs, the
+    /// return lands on the neutral stance, and only then the hold.
+    #[test]
+    fn a_duration_that_ends_inside_a_kick_finishes_it_and_returns_to_stand_first() {
+        let lc = LoopConfig {
+            settle_s: 0.2,
+            ..deployed(1, 1.0)
+        };
+        assert_eq!(lc.planned_s(), Some(0.5 + 1.5 + 0.2 + 0.3));
+        let (report, rows, tape) = logged(lc, "hold.onnx");
+        assert_eq!(report.ended_by, EndedBy::Completed, "{:?}", report.faults);
+        let seg = segments(&rows);
+        let kinds: Vec<u32> = seg.iter().map(|s| s.0).collect();
+        use flags::{HOLD, KICK, RAMP, RECOVER, SETTLE};
+        assert_eq!(kinds, [RAMP, KICK, SETTLE, RECOVER, HOLD]);
+        assert_eq!(seg[1].1, 150, "the whole 1.5 s clip");
+        assert_eq!(seg[2].1, 20, "its 0.2 s settle");
+        assert_eq!(report.stand_cycles, 0, "the duration ends the run at the stand");
+        let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+        let neutral = cfg.neutral_pose().map(|v| v as f32);
+        let clamped = Guard::new(&cfg, SafetyConfig::new(&cfg, 0.01), &neutral).clamp_to_limits(&neutral);
+        assert_eq!(*tape.writes.last().unwrap(), clamped, "held on the neutral stance");
+        // Without a clip the policy's phase lasts until the run ends: the duration ends it.
+        let lc = LoopConfig {
+            clip_duration_s: 0.0,
+            ..deployed(1, 1.0)
+        };
+        assert_eq!(lc.planned_s(), None);
+        let (report, rows, _) = logged(lc, "hold.onnx");
+        assert_eq!(report.ended_by, EndedBy::Completed, "{:?}", report.faults);
+        let kinds: Vec<u32> = segments(&rows).iter().map(|s| s.0).collect();
+        assert_eq!(kinds, [RAMP, KICK, HOLD]);
+        assert_eq!(report.ramp_cycles + report.cycles, 100);
+    }
+
+    /// A stop request inside a kick still ends the run at once (the operator's stop):
+    /// hold the last safe targets, torque off, `ended_by: signal`.
+    #[test]
+    fn a_signal_inside_a_kick_ends_the_run_at_once() {
+        let (cfg, mut policy) = hold_policy();
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let mut tape = Tape {
+            stop_at_ns: Some((1_000_000_000, stop.clone())),
+            ..tape_at(cfg.neutral_pose().map(|v| v as f32))
+        };
+        let guard = Guard::new(&cfg, SafetyConfig::new(&cfg, 0.01), &tape.pose);
+        let builder = ObservationBuilder::new(&cfg, crate::contract::TASK_BALL_OFFSET_M);
+        let report = ControlLoop::new(&cfg, &mut policy, builder, guard, None, deployed(1, 10.0))
+            .run(&mut tape, &stop)
+            .unwrap();
+        assert_eq!(report.ended_by, EndedBy::Signal, "{:?}", report.faults);
+        assert!(report.ramp_cycles >= 50, "{}", report.ramp_cycles);
+        assert!(
+            report.cycles > 0 && report.cycles < 150,
+            "ended inside the kick: {}",
+            report.cycles
+        );
+        assert_eq!(report.recover_cycles + report.stand_cycles, 0);
+        assert_eq!(report.hold_cycles, 5);
+        assert_eq!(tape.enables, [true, false], "torque on, then off");
+    }
+
     /// `kicks: 2`: two kicks, each from a ramp, with a recovery and a stand between.
     #[test]
     fn two_kicks_kick_twice_with_a_stand_between() {
@@ -1338,14 +1432,7 @@ mod tests {
             }
         });
         for ramp_s in [0.0, 0.01, 0.1, 0.5, 3.0, f64::NAN] {
-            let mut tape = Tape {
-                t_ns: 0,
-                pose: far,
-                writes: Vec::new(),
-                enables: Vec::new(),
-                dead_joint: None,
-                imu_dies_at_ns: None,
-            };
+            let mut tape = tape_at(far);
             let report = run_on(&mut tape, &cfg, &mut policy, ramp_s);
             assert_eq!(
                 report.ended_by,
@@ -1383,12 +1470,8 @@ mod tests {
     fn a_joint_without_a_reading_at_start_keeps_torque_off() {
         let (cfg, mut policy) = hold_policy();
         let mut tape = Tape {
-            t_ns: 0,
-            pose: cfg.neutral_pose().map(|v| v as f32),
-            writes: Vec::new(),
-            enables: Vec::new(),
             dead_joint: Some(3),
-            imu_dies_at_ns: None,
+            ..tape_at(cfg.neutral_pose().map(|v| v as f32))
         };
         let report = run_on(&mut tape, &cfg, &mut policy, 0.5);
         assert_eq!(report.ended_by, EndedBy::Fault);
@@ -1410,12 +1493,8 @@ mod tests {
     fn an_imu_that_goes_silent_mid_run_is_a_fault_after_imu_stale_ms() {
         let (cfg, mut policy) = hold_policy();
         let mut tape = Tape {
-            t_ns: 0,
-            pose: cfg.neutral_pose().map(|v| v as f32),
-            writes: Vec::new(),
-            enables: Vec::new(),
-            dead_joint: None,
             imu_dies_at_ns: Some(2_000_000_000),
+            ..tape_at(cfg.neutral_pose().map(|v| v as f32))
         };
         let report = run_for(&mut tape, &cfg, &mut policy, 0.5, 10.0);
         assert_eq!(report.ended_by, EndedBy::Fault, "{:?}", report.faults);

@@ -908,8 +908,8 @@ pub struct JointDiff {
 /// What a [`replay`] found.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Replay {
-    /// Records whose observation went through the policy (the kick's cycles:
-    /// [`crate::safety::flags::KICK`]).
+    /// Records whose observation went through the policy (the kick's cycles and the
+    /// settle's after it: [`crate::safety::flags::KICK`], [`crate::safety::flags::SETTLE`]).
     pub compared: usize,
     /// Records of other phases (ramp, recover, stand, hold: no policy ran).
     pub skipped: usize,
@@ -931,7 +931,7 @@ fn action_diff(a: f32, b: f32) -> f64 {
     }
 }
 
-/// Run every logged observation of the kick's cycles through `infer` and compare its
+/// Run every logged observation of the policy's cycles (kick and settle) through `infer` and compare its
 /// action with the logged one, per joint (`infer` is the policy: the observation already
 /// holds the logged previous action and phase, so a deterministic policy reproduces
 /// the run's actions exactly).
@@ -954,7 +954,7 @@ pub fn replay<E>(
     };
     let mut action = [0.0f32; ACTION_SIZE];
     for r in &log.records {
-        if r.flags & crate::safety::flags::KICK == 0 {
+        if r.flags & (crate::safety::flags::KICK | crate::safety::flags::SETTLE) == 0 {
             out.skipped += 1;
             continue;
         }
@@ -1343,13 +1343,15 @@ mod tests {
     #[test]
     fn replay_finds_the_largest_difference_and_its_cycle() {
         let mut log = read_log(written(0).1).unwrap();
-        for k in 0..5u64 {
+        // Ramp, three kick cycles, the settle (the policy at phase 0), the return.
+        for k in 0..6u64 {
             let mut r = Record {
                 cycle: k,
-                flags: if k == 0 {
-                    crate::safety::flags::RAMP
-                } else {
-                    crate::safety::flags::KICK
+                flags: match k {
+                    0 => crate::safety::flags::RAMP,
+                    4 => crate::safety::flags::SETTLE,
+                    5 => crate::safety::flags::RECOVER,
+                    _ => crate::safety::flags::KICK,
                 },
                 ..Record::default()
             };
@@ -1363,8 +1365,9 @@ mod tests {
             Ok::<_, ()>(())
         })
         .unwrap();
-        assert_eq!((same.compared, same.skipped, same.max_abs_diff), (4, 1, 0.0));
-        // Another: joint 7 differs by 0.1 * cycle, joint 3 is NaN at cycle 2.
+        assert_eq!((same.compared, same.skipped, same.max_abs_diff), (4, 2, 0.0));
+        // Another: joint 7 differs by 0.1 * cycle (largest in the settle: the return at
+        // cycle 5 ran no policy), joint 3 is NaN at cycle 2.
         let other = replay(&log, |obs, a| {
             *a = [0.5; ACTION_SIZE];
             a[7] = 0.5 + 0.1 * obs[0];

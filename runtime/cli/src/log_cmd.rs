@@ -276,7 +276,7 @@ fn run_replay(a: &ReplayArgs) -> anyhow::Result<()> {
             "0 (every action identical)".to_string()
         };
         println!(
-            "{}: {} cycles of the kick replayed through {} ({} records of other phases skipped): largest action difference {worst}, tolerance {:.1e}: {}",
+            "{}: {} cycles of the policy (kick, settle) replayed through {} ({} records of other phases skipped): largest action difference {worst}, tolerance {:.1e}: {}",
             a.log.display(),
             r.compared,
             a.policy.display(),

@@ -59,8 +59,12 @@ pub struct RunArgs {
     #[arg(long, allow_hyphen_values = true, value_parser = crate::args::f64_in(1.0, 1000.0))]
     pub rate: Option<f64>,
     /// Length of the whole run (ramp, kicks, recoveries, standing), s, in [0.01, 86400].
-    #[arg(long, default_value_t = 10.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.01, 86400.0))]
-    pub seconds: f64,
+    /// A kick that has begun is always finished and returned to the stand pose, so a
+    /// length shorter than the kicks need (each: --ramp, the clip, --settle, --recover;
+    /// --stand-s between) is refused. Default: what the kicks need plus 2 s standing; for
+    /// a policy without a clip, 10 s.
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.01, 86400.0))]
+    pub seconds: Option<f64>,
     /// Stand after the last kick until SIGINT/SIGTERM instead of ending at --seconds.
     #[arg(long, conflicts_with = "seconds")]
     pub forever: bool,
@@ -156,6 +160,43 @@ const MAX_STAND_S: f64 = 600.0;
 const MAX_RECOVER_S: f64 = 30.0;
 /// `--settle` of a policy trained on a looping clip (its contract has no trained stand).
 const LOOPED_POLICY_SETTLE_S: f64 = 0.5;
+/// The default `--seconds` stands this long after the last kick's return, s: the hold
+/// after which `marta eval` judges upright (`[safety]`'s strict definition).
+const DEFAULT_END_STAND_S: f64 = 2.0;
+/// The default `--seconds` of a policy without a clip, s.
+const CLIPLESS_SECONDS: f64 = 10.0;
+
+/// The run's length, s: `--seconds`, refused when shorter than the kicks need
+/// ([`LoopConfig::planned_s`]: a begun kick is always finished, so such a run would
+/// overrun it), or by default the kicks plus [`DEFAULT_END_STAND_S`].
+fn run_seconds(seconds: Option<f64>, lc: &LoopConfig) -> anyhow::Result<f64> {
+    let Some(planned) = lc.planned_s() else {
+        return Ok(seconds.unwrap_or(CLIPLESS_SECONDS));
+    };
+    match seconds {
+        None => Ok(planned + DEFAULT_END_STAND_S),
+        // A millisecond of slack for the decimal form of the sum.
+        Some(s) if s + 1e-3 >= planned => Ok(s),
+        Some(s) => {
+            let kicks = lc.kicks.max(1);
+            let between = if kicks > 1 {
+                format!(", and {} s standing between two", lc.stand_s)
+            } else {
+                String::new()
+            };
+            Err(crate::exit::usage(format!(
+                    "--seconds {s} ends inside the kick: a kick that has begun is finished and returned to the stand pose, \
+                     and {kicks} kick(s) of this policy need {planned:.2} s (each: --ramp {} s, the clip {:.2} s, --settle {} s, --recover {} s{between}); \
+                     give --seconds {:.2} or more, or leave it out",
+                    lc.ramp_s,
+                    lc.clip_duration_s,
+                    lc.settle_s,
+                    lc.recover_s,
+                    (planned * 100.0).ceil() / 100.0,
+            )))
+        }
+    }
+}
 
 /// The process exit status of a run that ended by `e`: non-zero exactly when it ended by
 /// a fault or an error.
@@ -190,11 +231,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         log::warn!("{w}");
     }
     let period_s = 1.0 / rate;
-    let lc = LoopConfig {
+    let mut lc = LoopConfig {
         period_ns: (period_s * 1e9).round() as u64,
-        // 0: stand after the last kick until a signal, only when spelled `--forever`
-        // (--seconds is at least 0.01 s).
-        duration_ns: if a.forever { 0 } else { (a.seconds * 1e9).round() as u64 },
+        // Set below, from --seconds and what the kicks need.
+        duration_ns: 0,
         kicks: a.repeat,
         kick_ns: 0,
         settle_s: a
@@ -210,6 +250,11 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         clip_duration_s: policy.contract().clip_duration_s,
         wall_clock: a.real_time,
     };
+    // 0: stand after the last kick until a signal, only when spelled `--forever`
+    // (--seconds is at least 0.01 s).
+    if !a.forever {
+        lc.duration_ns = (run_seconds(a.seconds, &lc)? * 1e9).round() as u64;
+    }
     let source = format!("marta run --policy {} --robot {:?}", a.policy.display(), a.robot);
     let header = LogHeader::new(&cfg, period_s, source);
     let live = match &a.foxglove {
@@ -369,6 +414,54 @@ fn run_sim(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn lc(clip_s: f64, kicks: u32) -> LoopConfig {
+        LoopConfig {
+            period_ns: 10_000_000,
+            duration_ns: 0,
+            kicks,
+            kick_ns: 0,
+            settle_s: 2.0,
+            recover_s: 0.5,
+            stand_pose: StandPose::Neutral,
+            stand_s: 1.0,
+            stand_after: true,
+            ramp_s: 1.0,
+            hold_s: 0.5,
+            dry_run: false,
+            clip_duration_s: clip_s,
+            wall_clock: false,
+        }
+    }
+
+    /// Regression (issue 11, item 2): `--seconds 10` on the 23.2 s video kick ended inside
+    /// the kick (hold, torque off, the robot on one leg). A length shorter than the kicks
+    /// need is refused with the figures; the default is what they need plus 2 s standing.
+    #[test]
+    fn a_seconds_shorter_than_the_kicks_is_refused_and_the_default_fits_them() {
+        let one = lc(23.2, 1);
+        // 1 s ramp + 23.2 s clip + 2 s settle + 0.5 s return.
+        assert!((run_seconds(None, &one).unwrap() - (26.7 + DEFAULT_END_STAND_S)).abs() < 1e-9);
+        assert_eq!(run_seconds(Some(26.7), &one).unwrap(), 26.7);
+        assert_eq!(run_seconds(Some(40.0), &one).unwrap(), 40.0);
+        let e = run_seconds(Some(10.0), &one).unwrap_err();
+        assert_eq!(crate::exit::Status::of(&e), crate::exit::Status::Usage);
+        let msg = e.to_string();
+        assert!(
+            msg.contains("--seconds 10 ends inside the kick")
+                && msg.contains("26.70 s")
+                && msg.contains("clip 23.20 s"),
+            "{msg}"
+        );
+        // Two kicks: twice that, and the stand between.
+        let two = lc(23.2, 2);
+        let e = run_seconds(Some(30.0), &two).unwrap_err().to_string();
+        assert!(e.contains("54.40 s") && e.contains("1 s standing between two"), "{e}");
+        // Without a clip the policy runs until the run ends: any length, 10 s by default.
+        let clipless = lc(0.0, 1);
+        assert_eq!(run_seconds(Some(0.2), &clipless).unwrap(), 0.2);
+        assert_eq!(run_seconds(None, &clipless).unwrap(), CLIPLESS_SECONDS);
+    }
 
     /// The exit status is non-zero exactly for a fault or an error: every value.
     #[test]

@@ -22,10 +22,22 @@ fn text(o: &Output) -> String {
     )
 }
 
-/// Record a short simulated kick (ramp 0.2 s, the kick's first 0.8 s).
+/// Record a short simulated kick: ramp 0.2 s, the whole kick (a begun kick is always
+/// finished), its settle and return to standing (2.73 s in all), a short stand. A dry
+/// run (hung from the pelvis): the SAC kick falls in its settle on most seeds, and the
+/// replay needs the policy's cycles, not a standing robot.
 fn record(log: &Path) {
     let o = marta()
-        .args(["run", "--seconds", "1", "--ramp", "0.2", "--json", "--policy"])
+        .args([
+            "run",
+            "--seconds",
+            "3",
+            "--ramp",
+            "0.2",
+            "--dry-run",
+            "--json",
+            "--policy",
+        ])
         .arg(repo("policies/kick.onnx"))
         .arg("--log")
         .arg(log)

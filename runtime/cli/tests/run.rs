@@ -179,7 +179,8 @@ fn a_completed_run_exits_zero() {
 }
 
 /// `--repeat 2` with the shipped kick: two kicks (each one pass over its clip), a
-/// recovery and a stand after each. A dry run (hung, nothing written), so that what is
+/// recovery and a stand after each (2 x (1 s ramp + 1.53 s clip + 0.5 s settle + 0.5 s
+/// return) + 1 s between: 8.07 s of the 9). A dry run (hung, nothing written), so that what is
 /// counted is the lifecycle, not whether the policy stands after its kick.
 #[test]
 fn repeat_2_kicks_twice() {
@@ -188,7 +189,7 @@ fn repeat_2_kicks_twice() {
             "run",
             "--dry-run",
             "--seconds",
-            "8",
+            "9",
             "--repeat",
             "2",
             "--stand-s",
@@ -225,6 +226,24 @@ fn a_dry_run_in_the_simulator_hangs_from_the_pelvis() {
     assert_eq!(v["ended_by"], "completed", "{v}");
     assert_eq!(v["torque_enabled"], false, "{v}");
     assert!(v["pelvis_moved_m"].as_f64().unwrap() < 1e-9, "{v}");
+}
+
+/// Regression (issue 11, item 2): a `--seconds` that ends inside the kick is refused
+/// before torque (usage, exit 2), with what the kick needs; nothing runs.
+#[test]
+fn a_seconds_that_ends_inside_the_kick_is_refused() {
+    let out = marta()
+        .args(["run", "--seconds", "2", "--json", "--policy"])
+        .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../policies/kick.onnx"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--seconds 2 ends inside the kick") && err.contains("give --seconds 3.54 or more"),
+        "{err}"
+    );
+    assert!(out.stdout.is_empty(), "no run summary: nothing ran");
 }
 
 /// Bad lifecycle arguments are one clear line and a non-zero exit.
