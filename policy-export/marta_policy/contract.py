@@ -11,7 +11,12 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = REPO / "firmware-config" / "marta.toml"
+# The DeepMimic kick retargeted to Marta: the reference of the first shipped policies, and the
+# contract's default (``marta policy contract`` without ``--reference``, ``--restamp``).
 DEFAULT_REFERENCE = REPO / "sim" / "data" / "motion" / "kick_ref.json"
+# The training default (``marta-train``, ``marta-export --prior-only``): the thesis's clip,
+# 6_freekick, retargeted from the video by the balanced retarget (sim/data/motion/README.md).
+VIDEO_REFERENCE = REPO / "sim" / "data" / "motion" / "6_freekick_ref.json"
 
 
 def marta_binary() -> list[str]:

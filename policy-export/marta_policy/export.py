@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import warnings
@@ -60,7 +61,7 @@ import onnx
 import torch as th
 from torch import nn
 
-from .contract import DEFAULT_CONFIG, DEFAULT_REFERENCE, Contract, run_marta
+from .contract import DEFAULT_CONFIG, DEFAULT_REFERENCE, VIDEO_REFERENCE, Contract, run_marta
 from .reference import ReferencePrior, fourier_features
 
 OPSET = 17
@@ -163,7 +164,7 @@ def prior_only_actor(reference: Path, rate: float, config: Path) -> tuple[Determ
 def load_actor(args) -> tuple[DeterministicActor, dict]:
     """The deterministic actor and what is known of its training."""
     if getattr(args, "prior_only", False):
-        return prior_only_actor(args.reference or DEFAULT_REFERENCE, args.rate or 25.0, args.config)
+        return prior_only_actor(args.reference or VIDEO_REFERENCE, args.rate or 25.0, args.config)
     if args.model and Path(args.model).suffix == ".pt":
         from . import fastsac
 
@@ -483,17 +484,35 @@ def main(argv: list[str] | None = None) -> int:
         extra["marta.export.prior"] = (
             f"Fourier series of the phase, {pr['harmonics']} harmonics, fitted to the reference's "
             f"{'servo goals (angles + gravity feed-forward)' if pr.get('feed_forward') else 'bare angles'}")
-    export_onnx(actor, contract, args.out, extra)
-    report = {"onnx": str(args.out), "rate_hz": rate, "residual": actor.prior is not None}
-    ok = True
-    if not args.no_parity:
-        obs = parity_observations(contract, args.parity_rollout, args.parity_random, seed=1)
-        par = parity(actor, args.out, obs, args.config)
-        report["parity"] = par
-        worst = max(par["torch_vs_onnxruntime"], par["torch_vs_rust"], par["onnxruntime_vs_rust"])
-        ok = worst <= args.tol
-        report["parity_ok"] = ok
-    return finish(args, args.out, report, ok, f"wrote {args.out} ({rate} Hz, residual: {report['residual']})")
+    # Written beside --out and checked there; --out is replaced only by a file that passed
+    # parity and the runtime's check, so a failed export never clobbers a working policy.
+    staged = staging_path(args.out)
+    try:
+        export_onnx(actor, contract, staged, extra)
+        report = {"onnx": str(args.out), "rate_hz": rate, "residual": actor.prior is not None}
+        ok = True
+        if not args.no_parity:
+            obs = parity_observations(contract, args.parity_rollout, args.parity_random, seed=1)
+            par = parity(actor, staged, obs, args.config)
+            report["parity"] = par
+            worst = max(par["torch_vs_onnxruntime"], par["torch_vs_rust"], par["onnxruntime_vs_rust"])
+            ok = worst <= args.tol
+            report["parity_ok"] = ok
+        rc = finish(args, staged, report, ok, f"wrote {args.out} ({rate} Hz, residual: {report['residual']})",
+                    shown=args.out)
+        if rc == 0:
+            os.replace(staged, args.out)
+        else:
+            print(f"marta-export: {args.out} left as it was", file=sys.stderr)
+        return rc
+    finally:
+        staged.unlink(missing_ok=True)
+
+
+def staging_path(out: Path) -> Path:
+    """Where an export is written before it passed its checks: beside ``out`` (the same
+    file system, so the final rename is atomic), a hidden ``.onnx`` file."""
+    return out.with_name(f".{out.stem}.partial{os.getpid()}.onnx")
 
 
 def check_file(args: argparse.Namespace) -> int:
@@ -516,13 +535,17 @@ def check_file(args: argparse.Namespace) -> int:
     return finish(args, args.check, report, ok, f"checked {args.check} ({rate:g} Hz)")
 
 
-def finish(args: argparse.Namespace, path: Path, report: dict, ok: bool, headline: str) -> int:
-    """The runtime's contract check of ``path``, then the report (text or JSON)."""
+def finish(args: argparse.Namespace, path: Path, report: dict, ok: bool, headline: str,
+           shown: Path | None = None) -> int:
+    """The runtime's contract check of ``path``, then the report (text or JSON), naming the
+    file ``shown`` (the destination of a staged export) where given."""
+    name = str(shown or path)
     try:
         check = run_marta("policy", "check", "--policy", str(path), "--config", str(args.config)).strip()
     except RuntimeError as e:  # the runtime refuses the file: say why, as the runtime said it
-        print(f"marta-export: the runtime refuses {path}: {e}", file=sys.stderr)
+        print(f"marta-export: the runtime refuses {name}: {str(e).replace(str(path), name)}", file=sys.stderr)
         return 1
+    check = check.replace(str(path), name)
     report["runtime_check"] = check
     if args.json:
         print(json.dumps(report, indent=2))

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch as th
 
-from .contract import DEFAULT_CONFIG, DEFAULT_REFERENCE, Contract
+from .contract import DEFAULT_CONFIG, VIDEO_REFERENCE, Contract
 from .fastsac import SAC, Laps, ReplayBuffer, SACConfig, check_format
 from .reference import ReferencePrior
 from .vec_env import INFO_KEYS, MartaVecEnv
@@ -303,6 +303,22 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
           f"steps/s, {(sac.updates - start_updates) / max(wall, 1e-9):.1f} updates/s); model {out / 'model.pt'}")
     return 0
 
+# The episode timeout of a looping clip (--loop-clip), s.
+LOOP_TIMEOUT_S = 20.0
+
+
+def clip_duration_s(reference: Path, p: argparse.ArgumentParser) -> float:
+    """The reference's clip length (its ``duration_s``), s; a file that cannot give it is one
+    clear line (``p.error``, exit 2)."""
+    try:
+        d = float(json.loads(Path(reference).read_text())["duration_s"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        p.error(f"--reference {reference}: no clip duration ({type(e).__name__}: {e})")
+    if not (d > 0 and d < float("inf")):
+        p.error(f"--reference {reference}: duration_s {d} is not a positive length")
+    return d
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="marta-train", description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="EXP-01", help="reward preset EXP-01 ... EXP-04 (thesis 5.3)")
@@ -319,7 +335,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="fit the residual prior to the bare reference angles (the policies before the gravity feed-forward)")
     p.add_argument("--prior-harmonics", type=int, default=None,
                    help="harmonics of the residual prior (default: the fewest within 1.5 deg of the goals, from 12 doubling)")
-    p.add_argument("--timeout", type=float, default=20.0, help="episode timeout, s")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="episode timeout, s (default: one pass over the clip and --stand-after, so that an episode "
+                        "from the standing start holds the whole deployed kick; with --loop-clip, 20 s)")
     p.add_argument("--stand-after", type=float, default=2.0,
                    help="the deployed kick's episode: one pass over the clip, then this many seconds of standing in "
                         "the neutral pose at phase 0 (as the deployed loop's settle), s")
@@ -344,7 +362,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--save-buffer", action="store_true", help="save the replay buffer with checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
+    p.add_argument("--reference", type=Path, default=VIDEO_REFERENCE,
+                   help="reference motion (default: 6_freekick retargeted from the video, as in the thesis; the "
+                        "DeepMimic kick of the first shipped policies is sim/data/motion/kick_ref.json)")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     p.add_argument("--randomize", action="store_true",
                    help="domain randomisation: each episode's world drawn from the [randomize] table of the "
@@ -365,6 +385,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--learning-starts ({args.learning_starts}) must be at least --batch ({args.batch})")
     if args.critic_net is not None and args.trainer == "sb3":
         p.error("--critic-net is for the fast trainer (SB3's net_arch is --net, for both)")
+    if args.timeout is None:
+        args.timeout = LOOP_TIMEOUT_S if args.loop_clip else clip_duration_s(args.reference, p) + args.stand_after
+    if not args.timeout > 0:
+        p.error(f"--timeout must be positive (got {args.timeout})")
 
     th.set_num_threads(args.torch_threads)
     out: Path = args.out

@@ -3,6 +3,7 @@ export -> parity -> the Rust runtime loads it and runs it on the simulated robot
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 from pathlib import Path
@@ -13,7 +14,7 @@ import pytest
 import torch as th
 
 from marta_policy import export, fastsac, train
-from marta_policy.contract import Contract, run_marta
+from marta_policy.contract import VIDEO_REFERENCE, Contract, run_marta
 from marta_policy.reference import ReferencePrior
 
 
@@ -94,8 +95,10 @@ def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path, capsys: pytes
     # runtime's settle after the kick defaults to it.
     assert meta["episode"] == {"one_pass_then_stand_s": 2.0}
     assert md["marta.trained_stand_s"] == "2"
-    contract = Contract.query(25.0, start_pose=meta["start_pose"])
-    assert md["marta.start_pose_rad"] != Contract.query(25.0).metadata["marta.start_pose_rad"]
+    # The training default is the video reference (issue 10, item 8), and the file says so.
+    assert meta["reference"] == str(VIDEO_REFERENCE) and md["marta.reference_clip"] == "video-6_freekick", md
+    contract = Contract.query(25.0, VIDEO_REFERENCE, start_pose=meta["start_pose"])
+    assert md["marta.start_pose_rad"] != Contract.query(25.0, VIDEO_REFERENCE).metadata["marta.start_pose_rad"]
     for k, v in contract.metadata.items():
         assert md[k] == v, k
     # The deterministic actor is exactly the trained actor's deterministic action.
@@ -168,3 +171,38 @@ def test_bad_inputs_are_refused(tmp_path: Path):
     assert export.main(["--check", str(garbage)]) == 2
     with pytest.raises(SystemExit):
         export.main(["--check", str(garbage), "--out", str(tmp_path / "y.onnx")])
+
+
+def test_the_episode_defaults_to_one_pass_over_the_video_clip_and_the_stand(tmp_path: Path,
+                                                                           capsys: pytest.CaptureFixture[str]):
+    """Issue 10, item 8: the training default is the video reference, and the episode's
+    timeout (absent --timeout) is its clip plus the trained stand, read from the file."""
+    duration = json.loads(VIDEO_REFERENCE.read_text())["duration_s"]
+    assert duration > 20.0, "6_freekick's balanced reference is the slowed 23 s clip"
+    assert train.clip_duration_s(VIDEO_REFERENCE, argparse.ArgumentParser()) == pytest.approx(duration)
+    # A reference that cannot say its length: one line, exit 2, before any training.
+    bad = tmp_path / "ref.json"
+    bad.write_text('{"frames": []}')
+    with pytest.raises(SystemExit) as e:
+        train.main(["--reference", str(bad), "--out", str(tmp_path / "o"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"--reference {bad}: no clip duration" in err and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_failed_export_leaves_the_existing_policy_as_it_was(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """The file is staged beside --out and replaced only once parity and the runtime's check
+    passed: an export that fails (here parity at a tolerance of 0) keeps the working policy."""
+    out = tmp_path / "kick.onnx"
+    out.write_bytes(b"the policy that flew yesterday")
+    args = ["--prior-only", "--reference", str(VIDEO_REFERENCE), "--out", str(out), "--parity-rollout", "10",
+            "--parity-random", "5"]
+    assert export.main([*args, "--tol", "0"]) == 1
+    err = capsys.readouterr().err
+    assert "parity above 0" in err and f"{out} left as it was" in err, err
+    assert out.read_bytes() == b"the policy that flew yesterday"
+    assert [p.name for p in tmp_path.iterdir()] == ["kick.onnx"], "no staged file left behind"
+    # The same export at the default tolerance replaces it with the checked file.
+    assert export.main(args) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    assert onnx.load(str(out)).graph.input[0].name and [p.name for p in tmp_path.iterdir()] == ["kick.onnx"]
