@@ -347,8 +347,9 @@ fn gains_stiffen_the_support_leg_until_both_feet_are_down() {
     }
 }
 
+/// Ignored until D = 192 (`KICK_D_GAIN`): at D = 128 the third seed fell in the sideways
+/// sway the strike starts.
 #[test]
-#[ignore = "fails today: 2 of the 3 seeds stay up; the third falls in a sideways sway the strike starts, which the servos barely damp (issue 10 item 5 unmet, sim/data/motion/README.md)"]
 fn open_loop_replay_of_the_balanced_synthetic_kick_stays_up_and_hits() {
     let (cfg, _, b) = balanced(&synthetic_kick());
     let rep = replay::open_loop(&b.reference, Arc::new(cfg), 3, 7, 2).unwrap();
@@ -395,8 +396,8 @@ fn the_committed_video_reference_fits_the_robot() {
 /// The committed balanced video reference, played open-loop on four seeds: a kick of a
 /// few seconds' swing, not tens (the time scaling slows each moment by what it needs),
 /// that stays up through the lift-off and the strike, moves the ball on every seed and
-/// ends standing on at least two (measured over 50 seeds in sim/data/motion/README.md:
-/// 60 % upright; seeds 0 and 3 of these four). The reference before the lift-off phase
+/// ends standing on all four (measured over 50 seeds in sim/data/motion/README.md: 98 %
+/// upright with D = 192 through the clip; at D = 128, 80 %, and two of these four). The reference before the lift-off phase
 /// and the torque bound fell within a second of lift-off and was 41.7 s long; the one
 /// before the sub-stepped solve and the compliant landing ended upright on no seed.
 #[test]
@@ -409,7 +410,7 @@ fn open_loop_the_committed_video_kick_stands_through_the_lift_off_and_hits() {
     assert!(info.time_scale < 10.0, "{info:?}");
     let rep = replay::open_loop(&r, cfg, 4, 0, 2).unwrap();
     let upright = rep.per_episode.iter().filter(|e| e.upright).count();
-    assert!(upright >= 2, "{upright} of 4 upright: {:#?}", rep.per_episode);
+    assert_eq!(upright, 4, "{upright} of 4 upright: {:#?}", rep.per_episode);
     for e in &rep.per_episode {
         assert!(e.hit, "{e:?}");
         let strike = replay::OPEN_LOOP_RAMP_S + r.meta.retarget.strike_time_s;

@@ -73,9 +73,11 @@ use crate::robot::BALL_RADIUS_M;
 
 /// The D gain of every MX servo through a balanced kick's clip (1.0 register units, Kd = D
 /// x 4 / 1000 PWM counts per tick/s). Measured open-loop on 6_freekick, 50 seeds, with D
-/// on every MX-64 at all times: D = 0 54 % upright, 64 76 %, 128 84 %; in the clip only
-/// (this schedule) 80 %.
-pub const KICK_D_GAIN: u8 = 128;
+/// on every MX-64 at all times: D = 0 54 % upright, 64 76 %, 128 84 %. In the clip only
+/// (this schedule), seeds 0-49: D = 128 80 %, 160 98 %, 192 98 % (seeds 1000-1049: 100 %),
+/// 224 98 %, 254 58 % (`sim/data/motion/README.md`). 192 is the middle of the plateau, so
+/// a servo whose gain is 20 % off (the `[randomize]` range) stays on it.
+pub const KICK_D_GAIN: u8 = 192;
 
 /// Margin of the CoM's ground projection inside the support pads' rectangle, m.
 pub const COM_MARGIN_M: f64 = 0.012;
