@@ -132,7 +132,9 @@ fn log_render_writes_an_mp4_of_h264_intra_frames() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("kick.log");
     let out = marta()
-        .args(["run", "--seconds", "0.6", "--ramp", "0.3", "--policy"])
+        // The whole kick (a begun kick is finished: 2.83 s), hung from the pelvis: the SAC
+        // kick falls in its settle on most seeds, and this test is about the rendering.
+        .args(["run", "--seconds", "3", "--ramp", "0.3", "--dry-run", "--policy"])
         .arg(root().join("policies/kick.onnx"))
         .arg("--log")
         .arg(&log)

@@ -59,9 +59,11 @@ fn iso(m: &DynamicMessage, pos: &str, rot: &str) -> Iso {
 fn mcap_export_is_foxglove_native_and_decodes_against_its_schemas() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("kick.log");
-    let policy = root().join("policies/kick.onnx");
+    // The shipped kick, whole (a begun kick is finished): it stays upright through it and
+    // moves the ball (the SAC kick.onnx leans past 50 deg in its settle on most seeds).
+    let policy = root().join("policies/kick-video.onnx");
     let out = marta()
-        .args(["run", "--seconds", "1.0", "--ramp", "0.3", "--policy"])
+        .args(["run", "--ramp", "0.3", "--policy"])
         .arg(&policy)
         .arg("--log")
         .arg(&log)
@@ -190,8 +192,14 @@ fn mcap_export_is_foxglove_native_and_decodes_against_its_schemas() {
             "/imu" => {
                 let o = field(&msg, "orientation");
                 let q = o.as_message().unwrap();
-                // Standing: world from sensor is near identity, so w (last, Foxglove's order) is ~1.
-                assert!(f64_of(q, "w") > 0.9, "w-last quaternion of an upright robot");
+                // Upright: the sensor's z axis within 30 deg of the world's (the kick turns
+                // the robot about the vertical, by up to 85 deg, so w alone says nothing).
+                // x, y, z, w are Foxglove's fields (w last in its order).
+                let (x, y, w) = (f64_of(q, "x"), f64_of(q, "y"), f64_of(q, "w"));
+                let n = (x * x + y * y + f64_of(q, "z").powi(2) + w * w).sqrt();
+                assert!((n - 1.0).abs() < 1e-3, "a unit quaternion: |q| = {n}");
+                let cos_tilt = 1.0 - 2.0 * (x * x + y * y);
+                assert!(cos_tilt > 30f64.to_radians().cos(), "an upright robot: cos(tilt) {cos_tilt}");
             }
             _ => {}
         }
