@@ -144,6 +144,8 @@ pub struct RobotModel {
     pub fall_links: Vec<usize>,
     /// Total mass, kg.
     pub mass: f64,
+    /// For each joint (index into `joints`), which links are on its child side.
+    child_side: Vec<Vec<bool>>,
 }
 
 fn origin(o: &urdf_rs::Pose) -> Isometry3<f64> {
@@ -342,6 +344,18 @@ impl RobotModel {
             .map(|n| link_index(n).ok_or_else(|| SimError::Model(format!("fall link \"{n}\" not in the URDF"))))
             .collect::<Result<_, _>>()?;
         let mass = links.iter().map(|l| l.mass).sum();
+        // Links come parents first, so one pass per joint marks a link when it is the
+        // joint's child or its parent link is marked.
+        let child_side = joints
+            .iter()
+            .map(|j| {
+                let mut side = vec![false; links.len()];
+                for l in 0..links.len() {
+                    side[l] = l == j.child || links[l].parent_joint.is_some_and(|pj| side[joints[pj].parent]);
+                }
+                side
+            })
+            .collect();
         Ok(RobotModel {
             links,
             joints,
@@ -350,7 +364,14 @@ impl RobotModel {
             imu: (imu_link, imu_pose),
             fall_links,
             mass,
+            child_side,
         })
+    }
+
+    /// Whether `link` is on the child side of joint `joint` (an index into `joints`): moved
+    /// by it.
+    pub fn moves(&self, joint: usize, link: usize) -> bool {
+        self.child_side[joint][link]
     }
 
     /// World pose of every link for a root pose and joint angles (joint order).

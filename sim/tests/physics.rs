@@ -247,3 +247,32 @@ fn command_latency_delays_by_one_write() {
     robot.write(&JointTargets::from_pose(&q)).unwrap();
     assert!((robot.servo(j).goal_rad() - 1.0).abs() < 1e-3);
 }
+
+#[test]
+fn a_joint_moves_its_child_side_and_nothing_else() {
+    let cfg = config();
+    let model = marta_sim::model::RobotModel::new(&cfg).unwrap();
+    let link = |n: &str| model.link_index(n).unwrap();
+    let joint = |child: &str| model.joints.iter().position(|j| j.child == link(child)).unwrap();
+    let knee = joint("left_shin");
+    for (l, moved) in [
+        ("left_shin", true),
+        ("left_ankle_link", true),
+        ("left_foot", true),
+        ("left_toe", true),
+        ("left_thigh", false),
+        ("pelvis", false),
+        ("right_foot", false),
+        ("torso", false),
+    ] {
+        assert_eq!(model.moves(knee, link(l)), moved, "left knee, {l}");
+    }
+    // The waist moves the whole upper body, neither leg.
+    let waist = joint("waist_yaw_link");
+    for l in ["torso", "head", "left_forearm", "right_forearm"] {
+        assert!(model.moves(waist, link(l)), "waist, {l}");
+    }
+    for l in ["pelvis", "left_foot", "right_toe"] {
+        assert!(!model.moves(waist, link(l)), "waist, {l}");
+    }
+}

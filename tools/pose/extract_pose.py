@@ -34,7 +34,7 @@ Processing, in this order:
    its frames. A video with no person in any frame is refused as such.
 5. **Filter** every coordinate (world and image) with a zero-phase low-pass: a 2nd-order
    Butterworth at ``--cutoff-hz`` (8 Hz; at most 0.8 of the Nyquist rate), run forward and
-   backward (``scipy.signal.filtfilt``, odd padding), so it adds no lag and the strike
+   backward (as ``scipy.signal.filtfilt``, odd padding; in numpy, see ``filtfilt_odd``), so it adds no lag and the strike
    instant stays where it was. Visibility is not filtered.
 
 Failures print ONE line on stderr (``extract_pose: <file>: <what is wrong>``), exit with
@@ -341,19 +341,77 @@ def fill(world, image, vis, detected, min_visibility: float, max_gap: int):
     return low, leg_vis
 
 
+def butter_lowpass(order: int, wn: float):
+    """Digital Butterworth low-pass of `order`, cut-off `wn` (a fraction of Nyquist), as
+    (b, a): scipy.signal.butter(order, wn)'s design (analogue prototype, pre-warped
+    cut-off, bilinear transform), in numpy; importing scipy.signal takes ~1.3 s, as long
+    as the pose model runs on a clip. tests/test_extract_pose.py checks it against scipy."""
+    import numpy as np
+
+    m = np.arange(-order + 1, order, 2)
+    p = -np.exp(1j * np.pi * m / (2 * order))
+    warped = 4.0 * np.tan(np.pi * wn / 2.0)
+    p = warped * p
+    k = warped**order
+    pz = (4.0 + p) / (4.0 - p)
+    kz = k * np.real(1.0 / np.prod(4.0 - p))
+    b = kz * np.poly(-np.ones(order))
+    a = np.real(np.poly(pz))
+    return b, a
+
+
+def _lfilter(b, a, x, zi):
+    """Direct form II transposed along axis 0 of `x` (a[0] = 1), from the state `zi`."""
+    import numpy as np
+
+    z = zi.copy()
+    y = np.empty_like(x)
+    n = len(b) - 1
+    for t in range(x.shape[0]):
+        y[t] = b[0] * x[t] + z[0]
+        for i in range(n - 1):
+            z[i] = b[i + 1] * x[t] + z[i + 1] - a[i + 1] * y[t]
+        z[n - 1] = b[n] * x[t] - a[n] * y[t]
+    return y
+
+
+def filtfilt_odd(b, a, x, padlen: int):
+    """Zero-phase filtering along axis 0 of `x`: scipy.signal.filtfilt(b, a, x, axis=0,
+    padtype="odd", padlen=padlen), in numpy (odd extension, the steady state of a step
+    as the initial state of each pass, forward then backward)."""
+    import numpy as np
+
+    b, a = np.asarray(b, float) / a[0], np.asarray(a, float) / a[0]
+    n = len(a) - 1
+    if padlen > 0:
+        ext = np.concatenate(
+            (2 * x[0] - x[padlen:0:-1], x, 2 * x[-1] - x[-2 : -(padlen + 2) : -1]), axis=0
+        )
+    else:
+        ext = x
+    # lfilter_zi: the state a unit step settles to, (I - A^T) zi = b[1:] - a[1:] b[0].
+    companion = np.zeros((n, n))
+    companion[0, :] = -a[1:]
+    companion[1:, :-1] += np.eye(n - 1)
+    zi = np.linalg.solve(np.eye(n) - companion.T, b[1:] - a[1:] * b[0])
+    shape = (n,) + (1,) * (x.ndim - 1)
+    y = _lfilter(b, a, ext, zi.reshape(shape) * ext[0])
+    y = _lfilter(b, a, y[::-1], zi.reshape(shape) * y[-1])[::-1]
+    return y[padlen : len(y) - padlen] if padlen > 0 else y
+
+
 def lowpass(world, image, fps: float, cutoff_hz: float):
     """Zero-phase Butterworth (module doc, step 5), in place. Returns the cut-off used."""
     import numpy as np
-    from scipy.signal import butter, filtfilt
 
     n = world.shape[0]
     cutoff = min(cutoff_hz, MAX_CUTOFF_OF_NYQUIST * fps / 2.0)
-    b, a = butter(FILTER_ORDER, cutoff / (fps / 2.0))
+    b, a = butter_lowpass(FILTER_ORDER, cutoff / (fps / 2.0))
     padlen = min(3 * max(len(a), len(b)), n - 1)
     if n >= 2:
         for arr in (world, image):
             flat = arr.reshape(n, -1)
-            flat[:] = filtfilt(b, a, flat, axis=0, padtype="odd", padlen=padlen)
+            flat[:] = filtfilt_odd(b, a, flat, padlen)
     assert np.isfinite(world).all() and np.isfinite(image).all()
     return cutoff
 

@@ -62,6 +62,7 @@ use marta_config::JOINT_COUNT;
 use marta_runtime::gains::{configured_p_gains, GainPhase, GainProfile, MAX_P_GAIN};
 use marta_runtime::safety::min_jerk;
 use nalgebra::{DMatrix, DVector, Isometry3, Point3, UnitQuaternion, Vector2, Vector3};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::events::{self, ClipEvents, KickFoot};
@@ -400,11 +401,15 @@ impl Rig {
     /// Smallest distance between the left and the right leg's capsules, m.
     pub fn leg_clearance(&self, poses: &[Isometry3<f64>]) -> f64 {
         let mut d = f64::INFINITY;
+        let left: Vec<(Point3<f64>, Point3<f64>, f64)> = self
+            .left_caps
+            .iter()
+            .map(|b| (poses[b.link] * b.a, poses[b.link] * b.b, b.radius))
+            .collect();
         for a in &self.right_caps {
             let (pa, qa) = (poses[a.link] * a.a, poses[a.link] * a.b);
-            for b in &self.left_caps {
-                let (pb, qb) = (poses[b.link] * b.a, poses[b.link] * b.b);
-                d = d.min(segment_distance(&pa, &qa, &pb, &qb) - a.radius - b.radius);
+            for (pb, qb, rb) in &left {
+                d = d.min(segment_distance(&pa, &qa, pb, qb) - a.radius - rb);
             }
         }
         d
@@ -597,20 +602,26 @@ impl Rig {
         let mut cost: f64 = r.iter().map(|v| v * v).sum();
         let mut lambda = 1e-3;
         let h = 1e-6;
-        let (mut rp, mut rm) = (Vec::new(), Vec::new());
         for _ in 0..LM_ITERATIONS {
             let m = r.len();
+            // Central differences, the columns on every core (each column is computed
+            // alone, so the result does not depend on the threads).
+            let columns: Vec<Vec<f64>> = (0..NV)
+                .into_par_iter()
+                .map(|k| {
+                    let (mut rp, mut rm) = (Vec::with_capacity(m), Vec::with_capacity(m));
+                    let mut xp = x;
+                    let mut xm = x;
+                    xp[k] += h;
+                    xm[k] -= h;
+                    self.residuals(t, &xp, &mut rp);
+                    self.residuals(t, &xm, &mut rm);
+                    rp.iter().zip(&rm).map(|(p, q)| (p - q) / (2.0 * h)).collect()
+                })
+                .collect();
             let mut jac = DMatrix::<f64>::zeros(m, NV);
-            for k in 0..NV {
-                let mut xp = x;
-                let mut xm = x;
-                xp[k] += h;
-                xm[k] -= h;
-                self.residuals(t, &xp, &mut rp);
-                self.residuals(t, &xm, &mut rm);
-                for i in 0..m {
-                    jac[(i, k)] = (rp[i] - rm[i]) / (2.0 * h);
-                }
+            for (k, col) in columns.iter().enumerate() {
+                jac.set_column(k, &DVector::from_column_slice(col));
             }
             let rv = DVector::from_column_slice(&r);
             let g = jac.transpose() * &rv;

@@ -567,43 +567,37 @@ pub fn static_joint_torques(
     use nalgebra::{Point3, Vector3};
     let g = Vector3::new(0.0, 0.0, -crate::robot::GRAVITY);
     let n = model.links.len();
-    // Subtree (child side) membership of each joint.
-    let mut parent_link = vec![usize::MAX; n];
-    for j in &model.joints {
-        parent_link[j.child] = j.parent;
-    }
-    let in_subtree = |root_link: usize, l: usize| -> bool {
-        let mut k = l;
-        loop {
-            if k == root_link {
-                return true;
-            }
-            if parent_link[k] == usize::MAX {
-                return false;
-            }
-            k = parent_link[k];
-        }
-    };
+    // Each link's centre of mass in the world and its weight, once for all joints.
+    let (centres, weights): (Vec<Point3<f64>>, Vec<Vector3<f64>>) = model
+        .links
+        .iter()
+        .enumerate()
+        .map(|(l, link)| (poses[l] * link.com, g * link.mass))
+        .unzip();
     let feet = [model.pads[0][0].link, model.pads[1][0].link];
     let mut out = [0.0; marta_config::JOINT_COUNT];
-    for spec in &model.joints {
+    for (ji, spec) in model.joints.iter().enumerate() {
+        let child_side = |l: usize| model.moves(ji, l);
         let pivot = Point3::from(poses[spec.child].translation.vector);
         let axis = poses[spec.child].rotation * spec.axis.into_inner();
-        let (mut m_child, mut m_total) = (Vector3::zeros(), Vector3::zeros());
-        for (l, link) in model.links.iter().enumerate() {
-            let m = (poses[l] * link.com - pivot).cross(&(g * link.mass));
-            m_total += m;
-            if in_subtree(spec.child, l) {
-                m_child += m;
-            }
+        let moment = |l: usize| (centres[l] - pivot).cross(&weights[l]);
+        let mut m_child = Vector3::zeros();
+        for l in (0..n).filter(|&l| child_side(l)) {
+            m_child += moment(l);
         }
         // The motor balances the child side's gravity and the ground's push on the feet
         // below it (each foot its share of the weight; its moment about the pivot is
-        // -share * total).
+        // -share * total). The whole body's moment only where a foot is on the child side.
         let mut tau = -m_child;
-        for (s, share) in [(0, 1.0 - w_right), (1, w_right)] {
-            if in_subtree(spec.child, feet[s]) {
-                tau += m_total * share;
+        if child_side(feet[0]) || child_side(feet[1]) {
+            let mut m_total = Vector3::zeros();
+            for l in 0..n {
+                m_total += moment(l);
+            }
+            for (s, share) in [(0, 1.0 - w_right), (1, w_right)] {
+                if child_side(feet[s]) {
+                    tau += m_total * share;
+                }
             }
         }
         out[spec.order] = tau.dot(&axis);

@@ -129,3 +129,41 @@ def test_bad_input_is_one_line_a_nonzero_exit_and_no_file(tmp_path, case, expect
     assert not out.exists()
     leftovers = list(out.parent.iterdir()) if out.parent.exists() else []
     assert leftovers == [], leftovers
+
+
+FILTER_CHECK = r"""
+import sys
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+import extract_pose as e
+from scipy.signal import butter, filtfilt
+
+rng = np.random.default_rng(0)
+worst = 0.0
+for order in (1, 2, 3, 4):
+    for wn in (0.05, 0.3, 0.8):
+        b, a = butter(order, wn)
+        b2, a2 = e.butter_lowpass(order, wn)
+        assert np.allclose(b, b2, rtol=1e-12, atol=1e-15), (order, wn, b, b2)
+        assert np.allclose(a, a2, rtol=1e-12, atol=1e-15), (order, wn, a, a2)
+        for n in (2, 3, 7, 36, 300):
+            x = rng.normal(size=(n, 4)).cumsum(axis=0)
+            pad = min(3 * max(len(a), len(b)), n - 1)
+            want = filtfilt(b, a, x, axis=0, padtype="odd", padlen=pad)
+            got = e.filtfilt_odd(b2, a2, x, pad)
+            assert got.shape == want.shape, (got.shape, want.shape)
+            worst = max(worst, float(np.abs(got - want).max()))
+print(worst)
+"""
+
+
+def test_the_numpy_filter_is_scipys_butter_and_filtfilt():
+    # The extractor filters in numpy (scipy.signal's import costs as much as the pose model's
+    # run); here it is held to scipy's design and zero-phase filtering, which .venv-pose has.
+    if not POSE_PYTHON.exists():
+        pytest.fail(f"{POSE_PYTHON} is missing: run `bash scripts/setup-python.sh`")
+    r = subprocess.run(
+        [str(POSE_PYTHON), "-c", FILTER_CHECK, str(EXTRACTOR.parent)], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, r.stderr
+    assert float(r.stdout) < 1e-9, r.stdout
