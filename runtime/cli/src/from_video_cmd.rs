@@ -1,13 +1,13 @@
 //! `marta motion from-video`: a video of a human kick to a reference motion for Marta.
 //!
 //! ```text
-//! marta motion from-video VIDEO --out REF.json [--kick-foot auto|left|right] [--plots DIR] [--json]
+//! marta motion from-video VIDEO --out REF.json [--method balanced|ik] [--kick-foot auto|left|right] [--plots DIR] [--json]
 //! marta motion from-video --landmarks CLIP.landmarks.json --out REF.json ...   (no pose model)
 //!
 //!  VIDEO ──extract──► REF.landmarks.json ──convert──► KeypointClip ──retarget──► REF.json
-//!        tools/pose/extract_pose.py      motion::landmarks       motion::retarget
-//!        (.venv-pose, BlazePose)         (z up, root from the      (today's reference
-//!                                         support foot's contact)   format)
+//!        tools/pose/extract_pose.py      motion::landmarks       motion::balance (default)
+//!        (.venv-pose, BlazePose)         (z up, root from the      or motion::retarget (ik);
+//!                                         support foot's contact)   today's reference format
 //!                         --plots DIR: DIR/<clip>.contact_sheet.png (tools/pose/contact_sheet.py)
 //! ```
 //!
@@ -32,6 +32,7 @@ use marta_sim::motion::{self, ReferenceMotion};
 use serde::Serialize;
 
 use crate::load_config;
+use crate::motion_cmd::{retarget_with, MethodArg};
 
 /// Which foot kicks in the video.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -65,6 +66,13 @@ pub struct FromVideoArgs {
     /// skeleton, Marta's retargeted pose) into this folder.
     #[arg(long)]
     plots: Option<PathBuf>,
+    /// How the human's pose becomes Marta's. `balanced`: the optimisation Marta can perform
+    /// open-loop (support foot fixed and flat, the CoM over the support pads, joint limits
+    /// and servo speeds, the legs apart, the kicking foot through the ball, the clip slowed
+    /// where the servos need it, a gain profile). `ik`: per-joint inverse kinematics of
+    /// every frame (a copy of the human, fast, which Marta cannot stand through).
+    #[arg(long, value_enum, default_value_t = MethodArg::Balanced)]
+    method: MethodArg,
     /// What the policy imitates, in [1, 2]: 1 = joint angles (IK), 2 = rescaled positions.
     #[arg(long, default_value_t = 1, allow_hyphen_values = true, value_parser = crate::args::int_in(1u8, 2))]
     procedure: u8,
@@ -112,6 +120,7 @@ struct Summary<'a> {
     fps: f64,
     filled_frames: Vec<usize>,
     duration_s: f64,
+    method: &'static str,
     kick_foot: &'static str,
     kick_foot_auto: &'static str,
     mirrored: bool,
@@ -293,7 +302,12 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
         },
         ..motion::RetargetOptions::default()
     };
-    let r: ReferenceMotion = motion::retarget(&clip, &cfg, &model, &opts)?;
+    let given = match a.kick_foot {
+        KickFoot::Auto => motion::events::KickFoot::Auto,
+        KickFoot::Left => motion::events::KickFoot::Given(motion::events::Foot::Left),
+        KickFoot::Right => motion::events::KickFoot::Given(motion::events::Foot::Right),
+    };
+    let r: ReferenceMotion = retarget_with(a.method, &clip, &cfg, &model, &opts, given)?;
     t.retarget_s = t0.elapsed().as_secs_f64();
 
     let t0 = Instant::now();
@@ -312,11 +326,8 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
     t.total_s = start.elapsed().as_secs_f64();
 
     let side = |right: bool| if right { "right" } else { "left" };
-    let kick_foot = match a.kick_foot {
-        KickFoot::Auto => side(auto_right),
-        KickFoot::Left => "left",
-        KickFoot::Right => "right",
-    };
+    // The human's kicking foot as the retarget used it (a left-footed kick is mirrored).
+    let kick_foot = side(!r.meta.retarget.mirrored);
     let travel = track.root.last().map_or(0.0, |p| (p - track.root[0]).xy().norm());
     let info = &r.meta.retarget;
     let s = Summary {
@@ -329,6 +340,10 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
         fps: lm.fps,
         filled_frames: (0..lm.len()).filter(|&i| lm.frames[i].filled).collect(),
         duration_s: r.duration_s(),
+        method: match a.method {
+            MethodArg::Ik => "ik",
+            MethodArg::Balanced => "balanced",
+        },
         kick_foot,
         kick_foot_auto: side(auto_right),
         mirrored: info.mirrored,

@@ -51,7 +51,7 @@ pub enum MotionCommand {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum MethodArg {
+pub(crate) enum MethodArg {
     /// Per-joint inverse kinematics of every frame (the DeepMimic reference's method).
     Ik,
     /// The balancing optimisation (support foot fixed, CoM over the pads, servo speeds).
@@ -296,6 +296,28 @@ fn parse_travel(s: &str) -> anyhow::Result<Option<f64>> {
     })
 }
 
+/// Retarget `clip` by `method`: per-joint IK with `opts`, or the balancing optimisation
+/// (`opts.procedure`, the kicking foot `kick_foot`; it mirrors a left-footed kick itself).
+pub(crate) fn retarget_with(
+    method: MethodArg,
+    clip: &KeypointClip,
+    cfg: &marta_config::RobotConfig,
+    model: &RobotModel,
+    opts: &motion::RetargetOptions,
+    kick_foot: motion::events::KickFoot,
+) -> anyhow::Result<ReferenceMotion> {
+    Ok(match method {
+        MethodArg::Ik => motion::retarget(clip, cfg, model, opts)?,
+        MethodArg::Balanced => {
+            let o = motion::balance::BalanceOptions {
+                procedure: opts.procedure,
+                kick_foot,
+            };
+            motion::balance::retarget_balanced(clip, cfg, model, &o)?.reference
+        }
+    })
+}
+
 #[derive(Serialize)]
 struct RetargetSummary<'a> {
     out: String,
@@ -330,25 +352,12 @@ fn retarget(a: RetargetArgs) -> anyhow::Result<()> {
         },
         ..motion::RetargetOptions::default()
     };
-    let r = match a.method {
-        MethodArg::Ik => motion::retarget(&clip, &cfg, &model, &opts)?,
-        MethodArg::Balanced => {
-            let b = motion::balance::retarget_balanced(
-                &clip,
-                &cfg,
-                &model,
-                &motion::balance::BalanceOptions {
-                    procedure: opts.procedure,
-                    kick_foot: match a.kick_foot {
-                        KickFootArg::Auto => motion::events::KickFoot::Auto,
-                        KickFootArg::Left => motion::events::KickFoot::Given(motion::events::Foot::Left),
-                        KickFootArg::Right => motion::events::KickFoot::Given(motion::events::Foot::Right),
-                    },
-                },
-            )?;
-            b.reference
-        }
+    let kick_foot = match a.kick_foot {
+        KickFootArg::Auto => motion::events::KickFoot::Auto,
+        KickFootArg::Left => motion::events::KickFoot::Given(motion::events::Foot::Left),
+        KickFootArg::Right => motion::events::KickFoot::Given(motion::events::Foot::Right),
     };
+    let r = retarget_with(a.method, &clip, &cfg, &model, &opts, kick_foot)?;
     r.save(&a.out)?;
     let info = &r.meta.retarget;
     let clamped: Vec<(String, usize, f64)> = cfg

@@ -199,7 +199,10 @@ fn mcap_export_is_foxglove_native_and_decodes_against_its_schemas() {
                 let n = (x * x + y * y + f64_of(q, "z").powi(2) + w * w).sqrt();
                 assert!((n - 1.0).abs() < 1e-3, "a unit quaternion: |q| = {n}");
                 let cos_tilt = 1.0 - 2.0 * (x * x + y * y);
-                assert!(cos_tilt > 30f64.to_radians().cos(), "an upright robot: cos(tilt) {cos_tilt}");
+                assert!(
+                    cos_tilt > 30f64.to_radians().cos(),
+                    "an upright robot: cos(tilt) {cos_tilt}"
+                );
             }
             _ => {}
         }

@@ -84,6 +84,8 @@ fn the_6_freekick_video_becomes_a_reference_with_its_landmarks_and_a_contact_she
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["clip"], "video-6_freekick", "{v}");
     assert_eq!(v["frames"], 36);
+    assert_eq!(v["method"], "balanced", "{v}");
+    assert_eq!(v["kick_foot"], "right", "{v}");
     for k in [
         "extract_s",
         "extract_pose_s",
@@ -100,6 +102,9 @@ fn the_6_freekick_video_becomes_a_reference_with_its_landmarks_and_a_contact_she
     let r = ReferenceMotion::load(&out).unwrap();
     assert_eq!(r.meta.clip_id, "video-6_freekick");
     assert!(r.meta.source.contains("sha256=2dabb1d7e0289950"), "{}", r.meta.source);
+    // The balanced retarget: a gain profile, and the clip slowed to what the servos follow.
+    assert!(r.gains().is_some(), "no gain profile: not the balanced retarget");
+    assert!(r.duration_s() > 10.0, "{} s", r.duration_s());
     // The landmark file beside the reference is the committed one, within the extractor
     // test's tolerance (tools/pose/tests): here, the same frames and video.
     let lm = marta_sim::motion::landmarks::Landmarks::load(&dir.path().join("6_freekick.landmarks.json")).unwrap();
@@ -133,8 +138,35 @@ fn a_committed_landmark_file_becomes_the_same_reference_without_the_pose_model()
         text.contains("time: extract none (landmark file given)") && text.contains("total"),
         "{text}"
     );
-    assert!(ReferenceMotion::load(&out).is_ok());
     assert!(!dir.path().join("ref.landmarks.json").exists());
+    // The default (balanced) retarget of the committed landmarks is the committed
+    // training reference, frame for frame and gain for gain: one pipeline makes both.
+    let made: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let committed: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root().join("sim/data/motion/6_freekick_ref.json")).unwrap())
+            .unwrap();
+    for k in ["frames", "gains", "retarget", "duration_s", "procedure"] {
+        assert!(
+            made[k] == committed[k],
+            "{k} differs from sim/data/motion/6_freekick_ref.json"
+        );
+    }
+    // `--method ik`: the per-joint copy of every frame, the human's own timing, no gains.
+    let ik = dir.path().join("ik.json");
+    let o = marta()
+        .args(["motion", "from-video", "--method", "ik", "--json", "--landmarks"])
+        .arg(&lm)
+        .arg("--out")
+        .arg(&ik)
+        .env("MARTA_POSE_VENV", dir.path().join("none"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["method"], "ik", "{v}");
+    let r = ReferenceMotion::load(&ik).unwrap();
+    assert!(r.gains().is_none());
+    assert!(r.duration_s() < 3.0, "{} s", r.duration_s());
 }
 
 #[test]
