@@ -98,7 +98,9 @@ def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path, capsys: pytes
     # The training default is the video reference (issue 10, item 8), and the file says so.
     assert meta["reference"] == str(VIDEO_REFERENCE) and md["marta.reference_clip"] == "video-6_freekick", md
     contract = Contract.query(25.0, VIDEO_REFERENCE, start_pose=meta["start_pose"])
-    assert md["marta.start_pose_rad"] != Contract.query(25.0, VIDEO_REFERENCE).metadata["marta.start_pose_rad"]
+    # "neutral": the runtime ramps to the neutral stance (every joint at 0 in marta.toml's
+    # neutral pose), which is also where the balanced video reference starts.
+    assert [float(v) for v in md["marta.start_pose_rad"].split(",")] == [0.0] * 25, md["marta.start_pose_rad"]
     for k, v in contract.metadata.items():
         assert md[k] == v, k
     # The deterministic actor is exactly the trained actor's deterministic action.
