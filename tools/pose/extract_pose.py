@@ -216,7 +216,8 @@ def _store(r, i, world, image, vis, to_px):
 
 def estimate(frames, model_complexity: int, settings: dict, min_visibility: float):
     """BlazePose on every frame (module doc, step 2): world (n,33,3), image (n,33,2) px,
-    visibility (n,33), detected (n,), recovered (n,) (found again in a zoomed crop)."""
+    visibility (n,33), detected (n,), recovered (n,) (found again in a zoomed crop), and
+    the wall time of the first frame's call (s; it includes loading the model)."""
     import cv2
     import numpy as np
 
@@ -230,6 +231,8 @@ def estimate(frames, model_complexity: int, settings: dict, min_visibility: floa
         detected = np.zeros(n, dtype=bool)
         recovered = np.zeros(n, dtype=bool)
         h, w = frames[0].shape[:2]
+        # The first frame's call also initialises the graph and loads the model (~0.3 s).
+        first_frame_s = 0.0
         with mp.solutions.pose.Pose(
             static_image_mode=settings["static_image_mode"],
             model_complexity=model_complexity,
@@ -239,7 +242,10 @@ def estimate(frames, model_complexity: int, settings: dict, min_visibility: floa
             min_tracking_confidence=settings["min_tracking_confidence"],
         ) as pose:
             for i, frame in enumerate(frames):
+                t0 = time.perf_counter()
                 r = pose.process(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+                if i == 0:
+                    first_frame_s = time.perf_counter() - t0
                 if r.pose_world_landmarks is None or r.pose_landmarks is None:
                     continue
                 detected[i] = True
@@ -250,7 +256,7 @@ def estimate(frames, model_complexity: int, settings: dict, min_visibility: floa
         good = judged_visibility(vis, detected) >= min_visibility
         tried = set()
         if good.all() or not good.any():
-            return world, image, vis, detected, recovered
+            return world, image, vis, detected, recovered, first_frame_s
         with mp.solutions.pose.Pose(
             static_image_mode=True,
             model_complexity=model_complexity,
@@ -285,7 +291,7 @@ def estimate(frames, model_complexity: int, settings: dict, min_visibility: floa
                             world[i], image[i], vis[i] = cand[0][0], cand[1][0], cand[2][0]
                             detected[i] = recovered[i] = good[i] = changed = True
                             break
-    return world, image, vis, detected, recovered
+    return world, image, vis, detected, recovered, first_frame_s
 
 
 def runs(mask):
@@ -453,8 +459,9 @@ def extract(video: Path, args) -> tuple[dict, dict]:
         "min_tracking_confidence": 0.5,
     }
     t0, c0 = time.perf_counter(), time.process_time()
-    world, image, vis, detected, recovered = estimate(frames, MODEL_COMPLEXITY, settings, args.min_visibility)
+    world, image, vis, detected, recovered, first_s = estimate(frames, MODEL_COMPLEXITY, settings, args.min_visibility)
     timings["estimate_s"] = time.perf_counter() - t0
+    timings["estimate_first_frame_s"] = first_s
     # CPU time of all the process's threads: the pose's cost whatever else the machine runs.
     timings["estimate_cpu_s"] = time.process_time() - c0
     n = len(frames)
@@ -551,6 +558,11 @@ def main(argv=None) -> int:
         "decode_s": round(timings["decode_s"], 4),
         "estimate_s": round(timings["estimate_s"], 4),
         "estimate_frames_per_s": round(n / timings["estimate_s"], 2),
+        # The model's rate once loaded: the frames after the first over their time.
+        "estimate_first_frame_s": round(timings["estimate_first_frame_s"], 4),
+        "estimate_steady_frames_per_s": (
+            round((n - 1) / (timings["estimate_s"] - timings["estimate_first_frame_s"]), 2) if n > 1 else None
+        ),
         "estimate_cpu_s": round(timings["estimate_cpu_s"], 4),
         "total_s": round(total, 4),
     }
@@ -560,7 +572,8 @@ def main(argv=None) -> int:
         print(
             f"{args.out}: {n} frames ({doc['video']['width']}x{doc['video']['height']}, {doc['video']['fps']:.2f} fps), "
             f"person in {s['detected_frames']}, filled {len(s['filled_frames'])}, mean trunk/leg visibility "
-            f"{s['mean_judged_visibility']:.2f}; pose {summary['estimate_frames_per_s']:.1f} frames/s, total {total:.2f} s"
+            f"{s['mean_judged_visibility']:.2f}; pose {summary['estimate_frames_per_s']:.1f} frames/s "
+            f"({summary['estimate_steady_frames_per_s'] or 0:.1f} after the first, which loads the model), total {total:.2f} s"
         )
     return 0
 

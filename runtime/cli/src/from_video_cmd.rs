@@ -95,6 +95,8 @@ struct Timings {
     extract_pose_s: Option<f64>,
     /// Pose estimator frames per second (wall clock).
     extract_pose_frames_per_s: Option<f64>,
+    /// The same after the first frame, whose call also loads the model.
+    extract_pose_steady_frames_per_s: Option<f64>,
     /// CPU time of the pose estimator, all threads (its cost whatever else the machine runs).
     extract_pose_cpu_s: Option<f64>,
     /// Reading and converting the landmark file (root track, key points).
@@ -221,6 +223,7 @@ fn extract(video: &Path, landmarks: &Path, t: &mut Timings) -> anyhow::Result<()
     t.extract_decode_s = s["decode_s"].as_f64();
     t.extract_pose_s = s["estimate_s"].as_f64();
     t.extract_pose_frames_per_s = s["estimate_frames_per_s"].as_f64();
+    t.extract_pose_steady_frames_per_s = s["estimate_steady_frames_per_s"].as_f64();
     t.extract_pose_cpu_s = s["estimate_cpu_s"].as_f64();
     Ok(())
 }
@@ -382,8 +385,9 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
         }
         let extract = match (a.video.is_some(), tm.extract_pose_s, tm.extract_pose_frames_per_s) {
             (true, Some(p), Some(f)) => format!(
-                "extract {:.2} s (pose {p:.2} s, {f:.1} frames/s, {:.2} s CPU)",
+                "extract {:.2} s (pose {p:.2} s, {f:.1} frames/s, {:.1} after the first, which loads the model; {:.2} s CPU)",
                 tm.extract_s,
+                tm.extract_pose_steady_frames_per_s.unwrap_or(f64::NAN),
                 tm.extract_pose_cpu_s.unwrap_or(f64::NAN)
             ),
             (true, _, _) => format!("extract {:.2} s", tm.extract_s),

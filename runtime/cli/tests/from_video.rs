@@ -90,6 +90,7 @@ fn the_6_freekick_video_becomes_a_reference_with_its_landmarks_and_a_contact_she
         "extract_s",
         "extract_pose_s",
         "extract_pose_frames_per_s",
+        "extract_pose_steady_frames_per_s",
         "extract_pose_cpu_s",
         "convert_s",
         "retarget_s",

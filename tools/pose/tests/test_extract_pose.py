@@ -52,6 +52,9 @@ def test_6_freekick_landmarks_match_the_committed_file(tmp_path):
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["frames"] == 36 and summary["detected_frames"] == 36
+    # The first frame's call (model load included) timed apart from the steady rate.
+    assert 0 < summary["estimate_first_frame_s"] < summary["estimate_s"], summary
+    assert summary["estimate_steady_frames_per_s"] >= summary["estimate_frames_per_s"] > 0, summary
     new, old = json.loads(out.read_text()), json.loads(COMMITTED.read_text())
     assert new["format"] == old["format"] == "marta-landmarks/1"
     assert new["source"] == old["source"]
