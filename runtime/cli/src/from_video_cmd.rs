@@ -23,7 +23,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use marta_sim::model::RobotModel;
 use marta_sim::motion::landmarks::Landmarks;
 use marta_sim::motion::reference::Procedure;
@@ -32,18 +32,7 @@ use marta_sim::motion::{self, ReferenceMotion};
 use serde::Serialize;
 
 use crate::load_config;
-use crate::motion_cmd::{retarget_with, MethodArg};
-
-/// Which foot kicks in the video.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum KickFoot {
-    /// The ankle with the higher peak horizontal speed (`motion::retarget::kicking_foot`).
-    Auto,
-    /// The left foot: the clip is mirrored into a right-footed reference.
-    Left,
-    /// The right foot: the clip is used as it is.
-    Right,
-}
+use crate::motion_cmd::{retarget_with, KickFootArg, MethodArg};
 
 /// `marta motion from-video`
 #[derive(Debug, Args)]
@@ -60,8 +49,8 @@ pub struct FromVideoArgs {
     out: PathBuf,
     /// Which foot kicks in the video. Marta kicks with her right foot: a left-footed
     /// kick is mirrored.
-    #[arg(long, value_enum, default_value_t = KickFoot::Auto)]
-    kick_foot: KickFoot,
+    #[arg(long, value_enum, default_value_t = KickFootArg::Auto)]
+    kick_foot: KickFootArg,
     /// Write a contact sheet (key frames: the video with its 2D landmarks, the human's 3D
     /// skeleton, Marta's retargeted pose) into this folder.
     #[arg(long)]
@@ -299,18 +288,13 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
             Procedure::Two
         },
         mirror: match a.kick_foot {
-            KickFoot::Auto => Mirror::Auto,
-            KickFoot::Left => Mirror::Always,
-            KickFoot::Right => Mirror::Never,
+            KickFootArg::Auto => Mirror::Auto,
+            KickFootArg::Left => Mirror::Always,
+            KickFootArg::Right => Mirror::Never,
         },
         ..motion::RetargetOptions::default()
     };
-    let given = match a.kick_foot {
-        KickFoot::Auto => motion::events::KickFoot::Auto,
-        KickFoot::Left => motion::events::KickFoot::Given(motion::events::Foot::Left),
-        KickFoot::Right => motion::events::KickFoot::Given(motion::events::Foot::Right),
-    };
-    let r: ReferenceMotion = retarget_with(a.method, &clip, &cfg, &model, &opts, given)?;
+    let r: ReferenceMotion = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot())?;
     t.retarget_s = t0.elapsed().as_secs_f64();
 
     let t0 = Instant::now();
@@ -370,7 +354,7 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
             s.kick_foot,
             if s.mirrored { ", mirrored to the right" } else { "" },
             s.kick_foot_auto,
-            if a.kick_foot == KickFoot::Auto {
+            if a.kick_foot == KickFootArg::Auto {
                 ""
             } else {
                 " overridden"

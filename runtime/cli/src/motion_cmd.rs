@@ -58,11 +58,27 @@ pub(crate) enum MethodArg {
     Balanced,
 }
 
+/// Which foot kicks in the human's clip (`marta motion retarget --kick-foot`, `marta motion
+/// from-video --kick-foot`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum KickFootArg {
+pub(crate) enum KickFootArg {
+    /// The ankle with the higher peak horizontal speed (`motion::retarget::kicking_foot`).
     Auto,
+    /// The left foot: the clip is mirrored into a right-footed reference.
     Left,
+    /// The right foot: the clip is used as it is.
     Right,
+}
+
+impl KickFootArg {
+    /// The kicking foot as the balanced retarget takes it.
+    pub(crate) fn foot(self) -> motion::events::KickFoot {
+        match self {
+            KickFootArg::Auto => motion::events::KickFoot::Auto,
+            KickFootArg::Left => motion::events::KickFoot::Given(motion::events::Foot::Left),
+            KickFootArg::Right => motion::events::KickFoot::Given(motion::events::Foot::Right),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -352,12 +368,7 @@ fn retarget(a: RetargetArgs) -> anyhow::Result<()> {
         },
         ..motion::RetargetOptions::default()
     };
-    let kick_foot = match a.kick_foot {
-        KickFootArg::Auto => motion::events::KickFoot::Auto,
-        KickFootArg::Left => motion::events::KickFoot::Given(motion::events::Foot::Left),
-        KickFootArg::Right => motion::events::KickFoot::Given(motion::events::Foot::Right),
-    };
-    let r = retarget_with(a.method, &clip, &cfg, &model, &opts, kick_foot)?;
+    let r = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot())?;
     r.save(&a.out)?;
     let info = &r.meta.retarget;
     let clamped: Vec<(String, usize, f64)> = cfg
