@@ -619,10 +619,7 @@ impl Rig {
                     rp.iter().zip(&rm).map(|(p, q)| (p - q) / (2.0 * h)).collect()
                 })
                 .collect();
-            let mut jac = DMatrix::<f64>::zeros(m, NV);
-            for (k, col) in columns.iter().enumerate() {
-                jac.set_column(k, &DVector::from_column_slice(col));
-            }
+            let jac = DMatrix::from_vec(m, NV, columns.concat());
             let rv = DVector::from_column_slice(&r);
             let g = jac.transpose() * &rv;
             let hess = jac.transpose() * &jac;

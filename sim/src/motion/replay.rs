@@ -260,10 +260,9 @@ pub fn open_loop_episode_with(
     let root = model.standing_root(&q0) * nalgebra::Isometry3::translation(0.0, 0.0, 0.0005);
     robot.reset_to(seed, &root, &q0);
     robot.enable(true).map_err(sim_err)?;
-    let profile = reference.gain_profile(cfg);
     // The deployed loop's and the training environment's mechanism: the phase in force at
     // each clip time, the configured gains outside the clip, written on a change.
-    let mut gains = marta_runtime::gains::GainWriter::new(profile.clone(), cfg);
+    let mut gains = marta_runtime::gains::GainWriter::new(reference.gain_profile(cfg), cfg);
     let period_ns = (OPEN_LOOP_PERIOD_S * 1e9).round() as u64;
     let d = reference.duration_s();
     let first = reference.sample(0.0).q;
@@ -283,7 +282,7 @@ pub fn open_loop_episode_with(
         } else if k <= n_ramp + n_clip {
             let t = ((k - n_ramp) as f64 * OPEN_LOOP_PERIOD_S).min(d);
             gains.apply(&mut robot, Some(t)).map_err(sim_err)?;
-            servo_goal_at(model, cfg, reference, &profile, t)
+            servo_goal_at(model, cfg, reference, gains.profile(), t)
         } else {
             gains.apply(&mut robot, None).map_err(sim_err)?;
             let s = min_jerk((k - n_ramp - n_clip) as f64 / n_ramp as f64);
