@@ -124,16 +124,21 @@ fn a_committed_landmark_file_becomes_the_same_reference_without_the_pose_model()
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("ref.json");
     let lm = root().join("sim/data/motion/video/6_freekick.landmarks.json");
-    let o = marta()
-        .args(["motion", "from-video", "--landmarks"])
-        .arg(&lm)
-        .arg("--out")
-        .arg(&out)
-        // No pose environment is needed without --plots.
-        .env("MARTA_POSE_VENV", dir.path().join("none"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // No pose environment is needed without --plots.
+    let from_landmarks = |out: &Path, extra: &[&str]| {
+        let o = marta()
+            .args(["motion", "from-video", "--landmarks"])
+            .arg(&lm)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .env("MARTA_POSE_VENV", dir.path().join("none"))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        o
+    };
+    let o = from_landmarks(&out, &[]);
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(
         text.contains("time: extract none (landmark file given)") && text.contains("total"),
@@ -154,15 +159,7 @@ fn a_committed_landmark_file_becomes_the_same_reference_without_the_pose_model()
     }
     // `--method ik`: the per-joint copy of every frame, the human's own timing, no gains.
     let ik = dir.path().join("ik.json");
-    let o = marta()
-        .args(["motion", "from-video", "--method", "ik", "--json", "--landmarks"])
-        .arg(&lm)
-        .arg("--out")
-        .arg(&ik)
-        .env("MARTA_POSE_VENV", dir.path().join("none"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = from_landmarks(&ik, &["--method", "ik", "--json"]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["method"], "ik", "{v}");
     let r = ReferenceMotion::load(&ik).unwrap();
