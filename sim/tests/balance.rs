@@ -294,9 +294,25 @@ fn the_kicking_foot_goes_through_the_ball() {
             .iter()
             .map(|f| (f.robot_points[Keypoint::RightToe.index()] - ball).norm() - BALL_RADIUS_M)
             .fold(f64::INFINITY, f64::min);
+        // As deep as asked, or as deep as the toe's height at the kick allows (the ball's
+        // centre right under or over the toe).
+        let r = &b.reference.meta.retarget;
+        let kick = b
+            .reference
+            .frames()
+            .iter()
+            .find(|f| f.t_s == r.strike_time_s)
+            .expect("a frame at the kick instant");
+        let dz = (kick.robot_points[Keypoint::RightToe.index()].z - BALL_RADIUS_M).abs();
+        let depth = BALL_PENETRATION_M.min(BALL_RADIUS_M - dz);
         assert!(
-            deepest <= -(BALL_PENETRATION_M - 0.005),
-            "{}: the toe gets to {deepest:.3} m of the ball's surface",
+            depth > 0.02,
+            "{}: the toe {dz:.3} m off the ball's centre height",
+            clip.id
+        );
+        assert!(
+            deepest <= -(depth - 0.005),
+            "{}: the toe gets to {deepest:.3} m of the ball's surface, {depth:.3} m asked",
             clip.id
         );
         // ... and the ball does not touch the robot standing in the first frame.

@@ -47,7 +47,8 @@
 //!             solution is per source frame, so only the times change)
 //! 7 ball      where Marta's kicking toe is at the kick instant: the centre on the ground
 //!             (one radius up), along the foot's horizontal velocity, so that the toe is
-//!             BALL_PENETRATION_M inside the ball: the foot goes through it
+//!             BALL_PENETRATION_M inside the ball (or as deep as the toe's height
+//!             allows): the foot goes through it
 //! 8 gains     every MX servo at MAX_P_GAIN (the support leg's above all) from the start
 //!             of the weight shift to the end of the shift back, the configured gains in
 //!             the SETTLE_S of still frames after it (both feet down, the CoM over the
@@ -114,8 +115,13 @@ pub const MAX_SUBSTEPS: usize = 12;
 pub const SHIFT_DT_S: f64 = 0.02;
 /// Smallest distance between a swing-leg capsule and a support-leg capsule, m.
 pub const LEG_CLEARANCE_M: f64 = 0.02;
-/// How far the kicking toe goes into the ball at the kick instant, m.
-pub const BALL_PENETRATION_M: f64 = 0.02;
+/// How far the kicking toe goes into the ball at the kick instant, m: the toe is aimed
+/// through the ball, not at its surface, so that it meets the ball before the swing's
+/// fastest moment. Measured open-loop, 10 seeds per clip, at 0.02 -> 0.05: ball travel
+/// 6_freekick 0.11 -> 0.16 m (50 seeds, upright 98 % both), 18_freekick 0.07 -> 0.12,
+/// 19_freekick 0.09 -> 0.26, 25_freekick1 0.04 -> 0.08, 11_freekick 0.06 -> 0.13 m
+/// (upright 90 -> 80 %, the others unchanged at 100 %; `sim/data/motion/README.md`).
+pub const BALL_PENETRATION_M: f64 = 0.05;
 /// Smallest gap between the ball and either standing foot, m.
 pub const BALL_CLEARANCE_M: f64 = 0.015;
 /// Highest the kicking toe may be at the kick instant (the ball lies on the ground), m.
@@ -1265,7 +1271,8 @@ pub fn retarget_balanced(
 }
 
 /// The ball where the kicking toe meets it: centre one radius up, along the foot's
-/// horizontal motion `v`, with the toe [`BALL_PENETRATION_M`] inside.
+/// horizontal motion `v`, with the toe [`BALL_PENETRATION_M`] inside, or, if the toe is
+/// too high or too low for that, the centre right under or over it (as deep as it can be).
 fn ball_at(toe: &Point3<f64>, v: &Vector3<f64>) -> [f64; 3] {
     let dir = Vector3::new(v.x, v.y, 0.0)
         .try_normalize(1e-9)
