@@ -7,8 +7,8 @@ use std::sync::Arc;
 use marta_config::{RobotConfig, JOINT_COUNT};
 use marta_sim::model::RobotModel;
 use marta_sim::motion::balance::{
-    self, retarget_balanced, BalanceOptions, Balanced, Rig, BALL_PENETRATION_M, COM_MARGIN_M, LEG_CLEARANCE_M,
-    SPEED_FRACTION,
+    self, retarget_balanced, BalanceOptions, Balanced, BallPlacement, Rig, BALL_PENETRATION_M, COM_MARGIN_M,
+    LEG_CLEARANCE_M, SPEED_FRACTION, STRIKE_TOE_MAX_Z_M,
 };
 use marta_sim::motion::events::{self, Foot, KickFoot};
 use marta_sim::motion::keypoints::{Keypoint, KeypointClip, KeypointFrame, KEYPOINT_COUNT};
@@ -407,6 +407,67 @@ fn the_committed_video_reference_fits_the_robot() {
     let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/motion/6_freekick_ref.json");
     marta_sim::motion::reference::ReferenceMotion::load_checked(&path, &cfg).unwrap();
+}
+
+/// `BallPlacement::FastestLow` places the ball where the swing's toe meets it low and
+/// fast (module doc, 7) and changes nothing else. 6_freekick's
+/// (`policies/experiments/video-strike-prior/reference.json`, `marta motion retarget
+/// --method balanced --ball fastest-low`; runtime/cli/tests/from_video.rs makes it again):
+/// at the strike frame the toe is between `BALL_PENETRATION_M` and `STRIKE_TOE_MAX_Z_M`
+/// high (below the ball's centre), `BALL_PENETRATION_M` inside the ball, moving forward
+/// at more than 0.5 m/s (0.89), in single support, and the frames and gains are the
+/// committed kick-instant reference's (at the human's kick instant the solved toe is
+/// 0.138 m high, above the ball's centre). The DeepMimic kick's swing has no such frame:
+/// it keeps the kick instant.
+#[test]
+fn the_fastest_low_ball_is_met_low_and_moving_forward_and_moves_nothing_else() {
+    let cfg = marta_config::load(marta_config::default_config_path()).unwrap();
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let load = |p: &str| marta_sim::motion::reference::ReferenceMotion::load_checked(&dir.join(p), &cfg).unwrap();
+    let fast = load("../policies/experiments/video-strike-prior/reference.json");
+    let at_kick = load("data/motion/6_freekick_ref.json");
+    let info = &fast.meta.retarget;
+    let frames = fast.frames();
+    let i = frames
+        .iter()
+        .position(|f| f.t_s == info.strike_time_s)
+        .expect("a strike frame");
+    let toe = |i: usize| frames[i].robot_points[Keypoint::RightToe.index()];
+    assert!(
+        (BALL_PENETRATION_M..=STRIKE_TOE_MAX_Z_M).contains(&toe(i).z),
+        "the toe {:.3} m high at the strike",
+        toe(i).z
+    );
+    let ball = Point3::from(info.ball_m);
+    let depth = BALL_RADIUS_M - (toe(i) - ball).norm();
+    assert!(
+        (depth - BALL_PENETRATION_M).abs() < 1e-9,
+        "the toe {depth:.4} m inside the ball"
+    );
+    let v = (toe(i + 1) - toe(i - 1)) / (frames[i + 1].t_s - frames[i - 1].t_s);
+    assert!(v.x > 0.5, "the toe moves forward at {:.3} m/s at the strike", v.x);
+    let b = info.balance.as_ref().expect("a balanced reference");
+    assert!(
+        info.strike_time_s > b.handover_s[0][1] && info.strike_time_s < b.handover_s[1][0],
+        "the strike at {} s is not in the swing: {:?}",
+        info.strike_time_s,
+        b.handover_s
+    );
+    assert!(info.strike_time_s < at_kick.meta.retarget.strike_time_s);
+    assert_eq!(fast.gains(), at_kick.gains());
+    assert_eq!(frames.len(), at_kick.frames().len());
+    for (a, b) in frames.iter().zip(at_kick.frames()) {
+        assert_eq!((a.t_s, a.q), (b.t_s, b.q));
+    }
+    // No qualifying frame: the kick instant's ball.
+    let clip = deepmimic::kick_clip();
+    let (cfg, model, at_kick) = balanced(&clip);
+    let opts = BalanceOptions {
+        ball: BallPlacement::FastestLow,
+        ..BalanceOptions::default()
+    };
+    let fast = retarget_balanced(&clip, &cfg, &model, &opts).unwrap();
+    assert_eq!(fast, at_kick);
 }
 
 /// The committed balanced video reference, played open-loop on four seeds: a kick of a

@@ -81,6 +81,27 @@ impl KickFootArg {
     }
 }
 
+/// Where the balanced retarget places the ball (`marta motion retarget --ball`, `marta
+/// motion from-video --ball`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub(crate) enum BallArg {
+    /// Where the kicking toe is at the human's kick instant.
+    KickInstant,
+    /// Where the swing's toe moves forward fastest below the ball's centre: a harder
+    /// strike, less robust (`BallPlacement::FastestLow`).
+    FastestLow,
+}
+
+impl BallArg {
+    /// The placement as the balanced retarget takes it.
+    pub(crate) fn placement(self) -> motion::balance::BallPlacement {
+        match self {
+            BallArg::KickInstant => motion::balance::BallPlacement::KickInstant,
+            BallArg::FastestLow => motion::balance::BallPlacement::FastestLow,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum MirrorArg {
     Auto,
@@ -129,6 +150,9 @@ pub struct RetargetArgs {
     /// The kicking foot (`balanced`): found from the motion, or given.
     #[arg(long, value_enum, default_value_t = KickFootArg::Auto)]
     kick_foot: KickFootArg,
+    /// Where the ball is placed (`balanced` only; default kick-instant).
+    #[arg(long, value_enum)]
+    ball: Option<BallArg>,
     /// Where to write the reference.
     #[arg(long)]
     out: PathBuf,
@@ -313,7 +337,8 @@ fn parse_travel(s: &str) -> anyhow::Result<Option<f64>> {
 }
 
 /// Retarget `clip` by `method`: per-joint IK with `opts`, or the balancing optimisation
-/// (`opts.procedure`, the kicking foot `kick_foot`; it mirrors a left-footed kick itself).
+/// (`opts.procedure`, the kicking foot `kick_foot`, the ball placed by `ball`; it mirrors a
+/// left-footed kick itself).
 pub(crate) fn retarget_with(
     method: MethodArg,
     clip: &KeypointClip,
@@ -321,13 +346,23 @@ pub(crate) fn retarget_with(
     model: &RobotModel,
     opts: &motion::RetargetOptions,
     kick_foot: motion::events::KickFoot,
+    ball: Option<BallArg>,
 ) -> anyhow::Result<ReferenceMotion> {
     Ok(match method {
+        MethodArg::Ik if ball.is_some() => {
+            return Err(crate::exit::with(
+                crate::exit::Status::Usage,
+                anyhow::anyhow!(
+                    "--ball places the balanced retarget's ball: give --method balanced, or leave --ball out"
+                ),
+            ))
+        }
         MethodArg::Ik => motion::retarget(clip, cfg, model, opts)?,
         MethodArg::Balanced => {
             let o = motion::balance::BalanceOptions {
                 procedure: opts.procedure,
                 kick_foot,
+                ball: ball.unwrap_or(BallArg::KickInstant).placement(),
             };
             motion::balance::retarget_balanced(clip, cfg, model, &o)?.reference
         }
@@ -368,7 +403,7 @@ fn retarget(a: RetargetArgs) -> anyhow::Result<()> {
         },
         ..motion::RetargetOptions::default()
     };
-    let r = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot())?;
+    let r = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot(), a.ball)?;
     r.save(&a.out)?;
     let info = &r.meta.retarget;
     let clamped: Vec<(String, usize, f64)> = cfg

@@ -157,6 +157,47 @@ fn a_committed_landmark_file_becomes_the_same_reference_without_the_pose_model()
             "{k} differs from sim/data/motion/6_freekick_ref.json"
         );
     }
+    // `--ball fastest-low`: the same motion, the ball where the swing's toe meets it low
+    // and fast: the committed experiment's reference (policies/experiments/video-strike-prior).
+    let fast = dir.path().join("fast.json");
+    from_landmarks(&fast, &["--ball", "fastest-low"]);
+    let fast: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&fast).unwrap()).unwrap();
+    let experiment: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("policies/experiments/video-strike-prior/reference.json")).unwrap(),
+    )
+    .unwrap();
+    for k in ["frames", "gains", "retarget", "duration_s", "procedure"] {
+        assert!(
+            fast[k] == experiment[k],
+            "{k} differs from policies/experiments/video-strike-prior/reference.json"
+        );
+    }
+    assert_eq!(fast["gains"], committed["gains"]);
+    assert_ne!(fast["retarget"]["ball_m"], committed["retarget"]["ball_m"]);
+    // ... which the per-joint copy has no part in: refused, one line, exit 2.
+    let o = marta()
+        .args([
+            "motion",
+            "from-video",
+            "--method",
+            "ik",
+            "--ball",
+            "fastest-low",
+            "--landmarks",
+        ])
+        .arg(&lm)
+        .arg("--out")
+        .arg(dir.path().join("refused.json"))
+        .env("MARTA_POSE_VENV", dir.path().join("none"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--method balanced") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(!dir.path().join("refused.json").exists());
     // `--method ik`: the per-joint copy of every frame, the human's own timing, no gains.
     let ik = dir.path().join("ik.json");
     let o = from_landmarks(&ik, &["--method", "ik", "--json"]);

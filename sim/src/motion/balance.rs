@@ -45,10 +45,14 @@
 //!             over RETIME_WINDOW_S either side (a running maximum) so the playback speed
 //!             changes gradually; time_scale records the swing's overall stretch (the
 //!             solution is per source frame, so only the times change)
-//! 7 ball      where Marta's kicking toe is at the kick instant: the centre on the ground
-//!             (one radius up), along the foot's horizontal velocity, so that the toe is
-//!             BALL_PENETRATION_M inside the ball (or as deep as the toe's height
-//!             allows): the foot goes through it
+//! 7 ball      where Marta's kicking toe is at the kick instant (BallPlacement::
+//!             KickInstant, the default) or, BallPlacement::FastestLow, where the solved
+//!             swing's toe moves forward fastest while low enough to meet the ball below
+//!             its centre (STRIKE_TOE_MAX_Z_M), the ball clear of both standing feet and
+//!             touched by nothing before (the kick instant where no frame qualifies): the
+//!             centre on the ground (one radius up), along the toe's horizontal velocity,
+//!             the toe BALL_PENETRATION_M inside (or as deep as its height allows): the
+//!             foot goes through it. Only the ball's place depends on this, not the motion
 //! 8 gains     every MX servo at MAX_P_GAIN (the support leg's above all) from the start
 //!             of the weight shift to the end of the shift back, the configured gains in
 //!             the SETTLE_S of still frames after it (both feet down, the CoM over the
@@ -122,6 +126,17 @@ pub const LEG_CLEARANCE_M: f64 = 0.02;
 /// 19_freekick 0.09 -> 0.26, 25_freekick1 0.04 -> 0.08, 11_freekick 0.06 -> 0.13 m
 /// (upright 90 -> 80 %, the others unchanged at 100 %; `sim/data/motion/README.md`).
 pub const BALL_PENETRATION_M: f64 = 0.05;
+/// [`BallPlacement::FastestLow`]: highest the kicking toe may be where the ball is placed
+/// on the swing's path, m: the foot meets the ball below its centre (0.11 m). Measured
+/// open-loop, 10 seeds, against the human's kick instant (where the solved toe of
+/// 6_freekick is 0.138 m high and slow): ball travel 6_freekick 0.155 -> 0.51 m,
+/// 25_freekick1 0.08 -> 0.47 m, 11_freekick 0.13 -> 0.47 m, upright 100 %, 100 %,
+/// 80 -> 70 %; 18_freekick and 19_freekick have no such point (their toes are higher when
+/// they move forward) and keep the kick instant (`sim/data/motion/README.md`).
+pub const STRIKE_TOE_MAX_Z_M: f64 = 0.075;
+/// The swing's toe may already be inside the placed ball in this much time before the
+/// contact frame (the approach), s; nothing else may touch it before.
+pub const STRIKE_APPROACH_S: f64 = 0.3;
 /// Smallest gap between the ball and either standing foot, m.
 pub const BALL_CLEARANCE_M: f64 = 0.015;
 /// Highest the kicking toe may be at the kick instant (the ball lies on the ground), m.
@@ -171,6 +186,8 @@ pub struct BalanceOptions {
     pub procedure: Procedure,
     /// Which foot kicks.
     pub kick_foot: KickFoot,
+    /// Where the ball is placed on the swing.
+    pub ball: BallPlacement,
 }
 
 impl Default for BalanceOptions {
@@ -178,8 +195,24 @@ impl Default for BalanceOptions {
         BalanceOptions {
             procedure: Procedure::One,
             kick_foot: KickFoot::Auto,
+            ball: BallPlacement::KickInstant,
         }
     }
+}
+
+/// Where a balanced reference places its ball (module doc, 7). Only the ball's place and
+/// the strike time depend on it, not the motion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BallPlacement {
+    /// Where the kicking toe is at the human's kick instant (the kicking ankle's peak
+    /// speed), [`BALL_PENETRATION_M`] inside (or as deep as the toe's height allows).
+    #[default]
+    KickInstant,
+    /// Where the swing's toe moves forward fastest while below [`STRIKE_TOE_MAX_Z_M`]
+    /// (`fastest_low_contact`); the kick instant where no frame qualifies. A harder strike,
+    /// and a less robust one: 6_freekick through the deployed cycle, ball 0.155 -> 0.53 m,
+    /// upright 100 % both, randomised 86 -> 62 % (`policies/experiments/video-strike-prior`).
+    FastestLow,
 }
 
 /// What the optimisation did and held, for the record (in the reference file).
@@ -1212,6 +1245,12 @@ pub fn retarget_balanced(
         });
     }
     let ball = ball.ok_or_else(|| fail("no kick frame".into()))?;
+    let (ball, kick_index) = match opts.ball {
+        BallPlacement::KickInstant => (ball, kick_index),
+        BallPlacement::FastestLow => {
+            fastest_low_contact(&rig, &frames, (swing_first + 1)..swing_last).unwrap_or((ball, kick_index))
+        }
+    };
     let ball_p = Point3::from(ball);
     let toe_ball = frames[swing_range]
         .iter()
@@ -1284,17 +1323,79 @@ fn ball_at(toe: &Point3<f64>, v: &Vector3<f64>) -> [f64; 3] {
     [toe.x + dir.x * d, toe.y + dir.y * d, r]
 }
 
+impl Rig {
+    /// The ball at `b` at least [`BALL_CLEARANCE_M`] from both feet's capsules in the
+    /// stance (where the robot stands before the kick, and the support foot all along).
+    fn ball_clear_of_stance(&self, b: &Point3<f64>) -> bool {
+        self.left_caps.iter().chain(&self.right_caps).all(|c| {
+            let (a, e) = (self.stance[c.link] * c.a, self.stance[c.link] * c.b);
+            segment_distance(&a, &e, b, b) - c.radius - BALL_RADIUS_M >= BALL_CLEARANCE_M
+        })
+    }
+}
+
+/// The ball on the swing's path (module doc, 7): among `swing`'s frames, the one where the
+/// kicking toe moves forward (+x, the line of play) fastest while it is high enough to be
+/// [`BALL_PENETRATION_M`] inside a ball lying on the ground and at most
+/// [`STRIKE_TOE_MAX_Z_M`] high, with that ball clear of both feet's stance and no
+/// earlier frame's knees, ankles or (before the [`STRIKE_APPROACH_S`] approach) kicking
+/// toe inside it. Returns the ball's centre and the frame's index, or `None` when no frame
+/// qualifies.
+fn fastest_low_contact(
+    rig: &Rig,
+    frames: &[ReferenceFrame],
+    swing: std::ops::Range<usize>,
+) -> Option<([f64; 3], usize)> {
+    let pt = |i: usize, k: Keypoint| frames[i].robot_points[k.index()];
+    const TOUCH: [Keypoint; 6] = [
+        Keypoint::RightToe,
+        Keypoint::RightAnkle,
+        Keypoint::RightKnee,
+        Keypoint::LeftToe,
+        Keypoint::LeftAnkle,
+        Keypoint::LeftKnee,
+    ];
+    let mut best: Option<(f64, [f64; 3], usize)> = None;
+    for i in swing.start.max(1)..swing.end.min(frames.len() - 1) {
+        let toe = pt(i, Keypoint::RightToe);
+        if toe.z > STRIKE_TOE_MAX_Z_M || toe.z < BALL_PENETRATION_M {
+            continue;
+        }
+        let v =
+            (pt(i + 1, Keypoint::RightToe) - pt(i - 1, Keypoint::RightToe)) / (frames[i + 1].t_s - frames[i - 1].t_s);
+        let forward = v.x;
+        if forward <= 0.0 || best.is_some_and(|(f, _, _)| forward <= f) {
+            continue;
+        }
+        let ball = ball_at(&toe, &Vector3::new(v.x, v.y, 0.0));
+        let b = Point3::from(ball);
+        if !rig.ball_clear_of_stance(&b) {
+            continue;
+        }
+        let approach_from = frames[i].t_s - STRIKE_APPROACH_S;
+        let touched = (0..i).any(|j| {
+            TOUCH
+                .iter()
+                .filter(|k| !(**k == Keypoint::RightToe && frames[j].t_s > approach_from))
+                .any(|k| (pt(j, *k) - b).norm() < BALL_RADIUS_M + BALL_TOUCH_M)
+        });
+        if !touched {
+            best = Some((forward, ball, i));
+        }
+    }
+    best.map(|(_, ball, i)| (ball, i))
+}
+
+/// A key point this close to the ball's surface counts as touching it, m.
+const BALL_TOUCH_M: f64 = 0.005;
+
 /// Offset of the kicking toe at the kick instant that keeps the ball (placed by
 /// [`ball_at`], moving +x) at least [`BALL_CLEARANCE_M`] from both standing feet's
 /// capsules: first forward, then outward (-y), in 5 mm steps up to 0.3 m.
 fn strike_offset(rig: &Rig, toe: &Point3<f64>) -> Vector3<f64> {
     let clear = |o: &Vector3<f64>| -> bool {
         let t = toe + o;
-        let b = Point3::from(ball_at(&t, &Vector3::x()));
-        rig.left_caps.iter().chain(&rig.right_caps).all(|c| {
-            let (a, e) = (rig.stance[c.link] * c.a, rig.stance[c.link] * c.b);
-            segment_distance(&a, &e, &b, &b) - c.radius - BALL_RADIUS_M >= BALL_CLEARANCE_M
-        })
+        rig.ball_clear_of_stance(&Point3::from(ball_at(&t, &Vector3::x())))
     };
     // The toe low enough to meet a ball lying on the ground, above the floor.
     let z = toe.z.clamp(KICK_TOE_MAX_Z_M - 0.01, KICK_TOE_MAX_Z_M);
