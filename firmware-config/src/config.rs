@@ -304,6 +304,32 @@ pub enum ServoGains {
     },
 }
 
+impl ServoGains {
+    /// The P gain register (`None` for a compliance servo, which has none).
+    pub fn p(&self) -> Option<u8> {
+        match *self {
+            ServoGains::Pid { p, .. } => Some(p),
+            ServoGains::Compliance { .. } => None,
+        }
+    }
+
+    /// The I gain register (`None` for a compliance servo).
+    pub fn i(&self) -> Option<u8> {
+        match *self {
+            ServoGains::Pid { i, .. } => Some(i),
+            ServoGains::Compliance { .. } => None,
+        }
+    }
+
+    /// The D gain register (`None` for a compliance servo).
+    pub fn d(&self) -> Option<u8> {
+        match *self {
+            ServoGains::Pid { d, .. } => Some(d),
+            ServoGains::Compliance { .. } => None,
+        }
+    }
+}
+
 /// One joint and its servo.
 #[derive(Debug, Clone, PartialEq)]
 pub struct JointConfig {

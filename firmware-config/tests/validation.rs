@@ -380,3 +380,35 @@ fn problems_point_at_their_own_line() {
         assert_eq!(line, want, "{what}: {p}");
     }
 }
+
+/// A servo's gains read the same through `ServoGains::{p, i, d}` as from its variant: an
+/// MX-64's PID registers, none for an AX-12's compliance (the shipped file has both).
+#[test]
+fn servo_gain_accessors_read_the_pid_registers_and_none_for_compliance() {
+    use marta_config::config::ServoGains;
+    let cfg = load(default_config_path()).unwrap();
+    let (mut pid, mut compliance) = (0, 0);
+    for j in &cfg.joints {
+        match j.gains {
+            ServoGains::Pid { p, i, d } => {
+                pid += 1;
+                assert_eq!(
+                    (j.gains.p(), j.gains.i(), j.gains.d()),
+                    (Some(p), Some(i), Some(d)),
+                    "{}",
+                    j.name
+                );
+            }
+            ServoGains::Compliance { .. } => {
+                compliance += 1;
+                assert_eq!(
+                    (j.gains.p(), j.gains.i(), j.gains.d()),
+                    (None, None, None),
+                    "{}",
+                    j.name
+                );
+            }
+        }
+    }
+    assert_eq!((pid, compliance), (23, 2));
+}

@@ -17,7 +17,7 @@
 //! their entries must be 0. A phase without `d_gain` keeps the configured D (every
 //! schedule written before D was scheduled).
 
-use marta_config::config::{RobotConfig, ServoGains};
+use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
 use serde::{Deserialize, Serialize};
 
@@ -297,21 +297,12 @@ impl GainWriter {
 
 /// The D gains of `marta.toml`, joint order (0 for compliance servos: no D gain).
 pub fn configured_d_gains(cfg: &RobotConfig) -> [u8; JOINT_COUNT] {
-    std::array::from_fn(|j| match cfg.joints[j].gains {
-        ServoGains::Pid { d, .. } => d,
-        ServoGains::Compliance { .. } => 0,
-    })
+    std::array::from_fn(|j| cfg.joints[j].gains.d().unwrap_or(0))
 }
 
 /// The P gains of `marta.toml`, joint order (0 for compliance servos: no P gain).
 pub fn configured_p_gains(cfg: &RobotConfig) -> [u8; JOINT_COUNT] {
-    let mut p = [0u8; JOINT_COUNT];
-    for (j, joint) in cfg.joints.iter().enumerate() {
-        if let ServoGains::Pid { p: pj, .. } = joint.gains {
-            p[j] = pj;
-        }
-    }
-    p
+    std::array::from_fn(|j| cfg.joints[j].gains.p().unwrap_or(0))
 }
 
 #[cfg(test)]
@@ -339,7 +330,7 @@ mod tests {
         stiff.name = "single_support".into();
         stiff.from_s = 0.5;
         for (j, joint) in cfg.joints.iter().enumerate() {
-            if matches!(joint.gains, ServoGains::Pid { .. }) {
+            if joint.gains.p().is_some() {
                 stiff.p_gain[j] = 200;
             }
         }

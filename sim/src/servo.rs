@@ -131,18 +131,12 @@ impl Servo {
 
     /// The D gain register in force (`None` for a compliance servo).
     pub fn d_gain(&self) -> Option<u8> {
-        match self.joint.gains {
-            ServoGains::Pid { d, .. } => Some(d),
-            ServoGains::Compliance { .. } => None,
-        }
+        self.joint.gains.d()
     }
 
     /// The P gain register in force (`None` for a compliance servo).
     pub fn p_gain(&self) -> Option<u8> {
-        match self.joint.gains {
-            ServoGains::Pid { p, .. } => Some(p),
-            ServoGains::Compliance { .. } => None,
-        }
+        self.joint.gains.p()
     }
 
     /// Stall torque with the scale applied, N m.

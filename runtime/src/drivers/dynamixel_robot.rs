@@ -123,18 +123,12 @@ impl ServoInfo {
 
     /// `marta.toml`'s I gain (0 for a compliance servo).
     fn configured_i(&self) -> u8 {
-        match self.gains {
-            ServoGains::Pid { i, .. } => i,
-            ServoGains::Compliance { .. } => 0,
-        }
+        self.gains.i().unwrap_or(0)
     }
 
     /// `marta.toml`'s D gain (0 for a compliance servo).
     fn configured_d(&self) -> u8 {
-        match self.gains {
-            ServoGains::Pid { d, .. } => d,
-            ServoGains::Compliance { .. } => 0,
-        }
+        self.gains.d().unwrap_or(0)
     }
 
     fn torque_enable(&self) -> &'static Register {
