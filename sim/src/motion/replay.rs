@@ -616,10 +616,22 @@ pub fn servo_goal_at(
     profile: &GainProfile,
     t_s: f64,
 ) -> [f64; marta_config::JOINT_COUNT] {
+    servo_goal_and_angles_at(model, cfg, reference, profile, t_s).0
+}
+
+/// [`servo_goal_at`] and the reference's angles it starts from (one sample of the clip).
+fn servo_goal_and_angles_at(
+    model: &crate::model::RobotModel,
+    cfg: &RobotConfig,
+    reference: &ReferenceMotion,
+    profile: &GainProfile,
+    t_s: f64,
+) -> ([f64; marta_config::JOINT_COUNT], [f64; marta_config::JOINT_COUNT]) {
     let d = reference.duration_s();
     let t = t_s.clamp(0.0, d);
     let smp = reference.sample(t.min(d - 1e-9));
-    gravity_feed_forward(model, cfg, &smp.root, &smp.q, &profile.at(t).p_gain)
+    let goal = gravity_feed_forward(model, cfg, &smp.root, &smp.q, &profile.at(t).p_gain);
+    (goal, smp.q)
 }
 
 /// The open-loop servo goals of a clip ([`servo_goal_at`]) sampled at a fixed rate.
@@ -657,8 +669,7 @@ pub fn servo_goals(reference: &ReferenceMotion, cfg: &RobotConfig, rate_hz: f64)
     let (mut t_s, mut goal_rad, mut max_offset) = (Vec::with_capacity(n + 1), Vec::with_capacity(n + 1), 0.0_f64);
     for k in 0..=n {
         let t = (k as f64 / rate_hz).min(d);
-        let g = servo_goal_at(&model, cfg, reference, &profile, t);
-        let q = reference.sample(t.min(d - 1e-9)).q;
+        let (g, q) = servo_goal_and_angles_at(&model, cfg, reference, &profile, t);
         max_offset = g.iter().zip(&q).fold(max_offset, |m, (a, b)| m.max((a - b).abs()));
         t_s.push(t);
         goal_rad.push(g);
