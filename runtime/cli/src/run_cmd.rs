@@ -299,6 +299,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         url
     });
     let inference = report.phases.infer;
+    let not_upright = end_warning(&end);
     let summary = RunSummary {
         policy: a.policy.display().to_string(),
         robot: match a.robot {
@@ -337,6 +338,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             if r.faults.is_empty() { "none".to_string() } else { r.faults.join("; ") }
         );
     }
+    if let Some(w) = not_upright {
+        log::warn!("{w}");
+    }
     let r = &summary.report;
     if exit_failed(r.ended_by) {
         // Exit status 6 for a fault, 5 for a failure of the robot (or the policy).
@@ -351,6 +355,19 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         ));
     }
     Ok(())
+}
+
+/// The warning for a simulated robot that is not upright when the run ends, whatever
+/// ended it: a fall that starts in the last cycles (the hold before torque off, where the
+/// guard's fall check no longer changes what happens) ends a run `completed` with the
+/// robot on the ground.
+fn end_warning(end: &SimEnd) -> Option<String> {
+    (end.upright == Some(false)).then(|| {
+        format!(
+            "the simulated robot is not upright at the end of the run (torso tilt {:.1} deg, `[safety]`'s upright bounds)",
+            end.tilt_deg.unwrap_or(f64::NAN)
+        )
+    })
 }
 
 /// Where the simulated robot ended (all `None` on the hardware).
@@ -413,6 +430,20 @@ fn run_sim(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_robot_not_upright_at_the_end_is_warned_of_and_an_upright_or_real_one_is_not() {
+        let end = |upright, tilt_deg| super::SimEnd {
+            upright,
+            tilt_deg,
+            pelvis_moved_m: None,
+        };
+        let w = super::end_warning(&end(Some(false), Some(88.38))).expect("a warning");
+        assert!(w.contains("not upright") && w.contains("88.4 deg"), "{w}");
+        assert_eq!(super::end_warning(&end(Some(true), Some(0.2))), None);
+        // The hardware has no probe of its own pose at the end: nothing to say.
+        assert_eq!(super::end_warning(&end(None, None)), None);
+    }
+
     use super::*;
 
     fn lc(clip_s: f64, kicks: u32) -> LoopConfig {
