@@ -338,10 +338,11 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             if r.faults.is_empty() { "none".to_string() } else { r.faults.join("; ") }
         );
     }
-    if let Some(w) = not_upright {
+    let r = &summary.report;
+    // A run that ended by a fault or an error says so in its one error line below.
+    if let Some(w) = not_upright.filter(|_| !exit_failed(r.ended_by)) {
         log::warn!("{w}");
     }
-    let r = &summary.report;
     if exit_failed(r.ended_by) {
         // Exit status 6 for a fault, 5 for a failure of the robot (or the policy).
         let status = if r.ended_by == EndedBy::Fault {
@@ -357,10 +358,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The warning for a simulated robot that is not upright when the run ends, whatever
-/// ended it: a fall that starts in the last cycles (the hold before torque off, where the
-/// guard's fall check no longer changes what happens) ends a run `completed` with the
-/// robot on the ground.
+/// The warning for a simulated robot that is not upright when the run ends: a fall that
+/// starts in the last cycles (the hold before torque off, where the guard's fall check no
+/// longer changes what happens) ends a run `completed` with the robot on the ground. Given
+/// only for a run that did not end by a fault or an error (those exit with one error line).
 fn end_warning(end: &SimEnd) -> Option<String> {
     (end.upright == Some(false)).then(|| {
         format!(
