@@ -431,21 +431,21 @@ fn run_sim(
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn a_robot_not_upright_at_the_end_is_warned_of_and_an_upright_or_real_one_is_not() {
-        let end = |upright, tilt_deg| super::SimEnd {
+        let end = |upright, tilt_deg| SimEnd {
             upright,
             tilt_deg,
             pelvis_moved_m: None,
         };
-        let w = super::end_warning(&end(Some(false), Some(88.38))).expect("a warning");
+        let w = end_warning(&end(Some(false), Some(88.38))).expect("a warning");
         assert!(w.contains("not upright") && w.contains("88.4 deg"), "{w}");
-        assert_eq!(super::end_warning(&end(Some(true), Some(0.2))), None);
+        assert_eq!(end_warning(&end(Some(true), Some(0.2))), None);
         // The hardware has no probe of its own pose at the end: nothing to say.
-        assert_eq!(super::end_warning(&end(None, None)), None);
+        assert_eq!(end_warning(&end(None, None)), None);
     }
-
-    use super::*;
 
     fn lc(clip_s: f64, kicks: u32) -> LoopConfig {
         LoopConfig {

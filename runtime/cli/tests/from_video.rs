@@ -125,8 +125,8 @@ fn a_committed_landmark_file_becomes_the_same_reference_without_the_pose_model()
     let out = dir.path().join("ref.json");
     let lm = root().join("sim/data/motion/video/6_freekick.landmarks.json");
     // No pose environment is needed without --plots.
-    let from_landmarks = |out: &Path, extra: &[&str]| {
-        let o = marta()
+    let run = |out: &Path, extra: &[&str]| {
+        marta()
             .args(["motion", "from-video", "--landmarks"])
             .arg(&lm)
             .arg("--out")
@@ -134,7 +134,10 @@ fn a_committed_landmark_file_becomes_the_same_reference_without_the_pose_model()
             .args(extra)
             .env("MARTA_POSE_VENV", dir.path().join("none"))
             .output()
-            .unwrap();
+            .unwrap()
+    };
+    let from_landmarks = |out: &Path, extra: &[&str]| {
+        let o = run(out, extra);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         o
     };
@@ -147,57 +150,34 @@ fn a_committed_landmark_file_becomes_the_same_reference_without_the_pose_model()
     assert!(!dir.path().join("ref.landmarks.json").exists());
     // The default (balanced) retarget of the committed landmarks is the committed
     // training reference, frame for frame and gain for gain: one pipeline makes both.
-    let made: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
-    let committed: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(root().join("sim/data/motion/6_freekick_ref.json")).unwrap())
-            .unwrap();
-    for k in ["frames", "gains", "retarget", "duration_s", "procedure"] {
-        assert!(
-            made[k] == committed[k],
-            "{k} differs from sim/data/motion/6_freekick_ref.json"
-        );
-    }
+    let json = |p: &Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap() };
+    // `made` is the committed file `name` in every field the pipeline writes.
+    let same_as = |made: &serde_json::Value, name: &str| -> serde_json::Value {
+        let committed = json(&root().join(name));
+        for k in ["frames", "gains", "retarget", "duration_s", "procedure"] {
+            assert!(made[k] == committed[k], "{k} differs from {name}");
+        }
+        committed
+    };
+    let committed = same_as(&json(&out), "sim/data/motion/6_freekick_ref.json");
     // `--ball fastest-low`: the same motion, the ball where the swing's toe meets it low
     // and fast: the committed experiment's reference (policies/experiments/video-strike-prior).
     let fast = dir.path().join("fast.json");
     from_landmarks(&fast, &["--ball", "fastest-low"]);
-    let fast: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&fast).unwrap()).unwrap();
-    let experiment: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(root().join("policies/experiments/video-strike-prior/reference.json")).unwrap(),
-    )
-    .unwrap();
-    for k in ["frames", "gains", "retarget", "duration_s", "procedure"] {
-        assert!(
-            fast[k] == experiment[k],
-            "{k} differs from policies/experiments/video-strike-prior/reference.json"
-        );
-    }
+    let fast = json(&fast);
+    same_as(&fast, "policies/experiments/video-strike-prior/reference.json");
     assert_eq!(fast["gains"], committed["gains"]);
     assert_ne!(fast["retarget"]["ball_m"], committed["retarget"]["ball_m"]);
     // ... which the per-joint copy has no part in: refused, one line, exit 2.
-    let o = marta()
-        .args([
-            "motion",
-            "from-video",
-            "--method",
-            "ik",
-            "--ball",
-            "fastest-low",
-            "--landmarks",
-        ])
-        .arg(&lm)
-        .arg("--out")
-        .arg(dir.path().join("refused.json"))
-        .env("MARTA_POSE_VENV", dir.path().join("none"))
-        .output()
-        .unwrap();
+    let refused = dir.path().join("refused.json");
+    let o = run(&refused, &["--method", "ik", "--ball", "fastest-low"]);
     assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("--method balanced") && err.trim().lines().count() == 1,
         "{err}"
     );
-    assert!(!dir.path().join("refused.json").exists());
+    assert!(!refused.exists());
     // `--method ik`: the per-joint copy of every frame, the human's own timing, no gains.
     let ik = dir.path().join("ik.json");
     let o = from_landmarks(&ik, &["--method", "ik", "--json"]);
