@@ -27,7 +27,7 @@ use clap::Args;
 use marta_sim::model::RobotModel;
 use marta_sim::motion::landmarks::Landmarks;
 use marta_sim::motion::reference::Procedure;
-use marta_sim::motion::retarget::{kicking_foot, Mirror};
+use marta_sim::motion::retarget::kicking_foot;
 use marta_sim::motion::{self, ReferenceMotion};
 use serde::Serialize;
 
@@ -290,11 +290,7 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
         } else {
             Procedure::Two
         },
-        mirror: match a.kick_foot {
-            KickFootArg::Auto => Mirror::Auto,
-            KickFootArg::Left => Mirror::Always,
-            KickFootArg::Right => Mirror::Never,
-        },
+        mirror: a.kick_foot.mirror(),
         ..motion::RetargetOptions::default()
     };
     let r: ReferenceMotion = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot(), a.ball)?;

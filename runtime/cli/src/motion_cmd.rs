@@ -79,6 +79,17 @@ impl KickFootArg {
             KickFootArg::Right => motion::events::KickFoot::Given(motion::events::Foot::Right),
         }
     }
+
+    /// The per-joint retarget's mirroring for this kicking foot: a left-footed clip is
+    /// mirrored into a right-footed reference (`marta motion from-video`, which has no
+    /// `--mirror` of its own).
+    pub(crate) fn mirror(self) -> Mirror {
+        match self {
+            KickFootArg::Auto => Mirror::Auto,
+            KickFootArg::Left => Mirror::Always,
+            KickFootArg::Right => Mirror::Never,
+        }
+    }
 }
 
 /// Where the balanced retarget places the ball (`marta motion retarget --ball`, `marta

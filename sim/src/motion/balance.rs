@@ -440,18 +440,23 @@ impl Rig {
     /// Smallest distance between the left and the right leg's capsules, m.
     pub fn leg_clearance(&self, poses: &[Isometry3<f64>]) -> f64 {
         let mut d = f64::INFINITY;
-        let left: Vec<(Point3<f64>, Point3<f64>, f64)> = self
-            .left_caps
-            .iter()
-            .map(|b| (poses[b.link] * b.a, poses[b.link] * b.b, b.radius))
-            .collect();
-        for a in &self.right_caps {
-            let (pa, qa) = (poses[a.link] * a.a, poses[a.link] * a.b);
-            for (pb, qb, rb) in &left {
-                d = d.min(segment_distance(&pa, &qa, pb, qb) - a.radius - rb);
+        for b in &self.left_caps {
+            let (pb, qb) = (poses[b.link] * b.a, poses[b.link] * b.b);
+            for a in &self.right_caps {
+                let (pa, qa) = (poses[a.link] * a.a, poses[a.link] * a.b);
+                d = d.min(segment_distance(&pa, &qa, &pb, &qb) - a.radius - b.radius);
             }
         }
         d
+    }
+
+    /// The ball at `b` at least [`BALL_CLEARANCE_M`] from both feet's capsules in the
+    /// stance (where the robot stands before the kick, and the support foot all along).
+    fn ball_clear_of_stance(&self, b: &Point3<f64>) -> bool {
+        self.left_caps.iter().chain(&self.right_caps).all(|c| {
+            let (a, e) = (self.stance[c.link] * c.a, self.stance[c.link] * c.b);
+            segment_distance(&a, &e, b, b) - c.radius - BALL_RADIUS_M >= BALL_CLEARANCE_M
+        })
     }
 
     /// Largest distance of a foot's sole points from their stance positions, m, and its
@@ -1321,17 +1326,6 @@ fn ball_at(toe: &Point3<f64>, v: &Vector3<f64>) -> [f64; 3] {
     let dz = r - toe.z;
     let d = (inside * inside - dz * dz).max(0.0).sqrt();
     [toe.x + dir.x * d, toe.y + dir.y * d, r]
-}
-
-impl Rig {
-    /// The ball at `b` at least [`BALL_CLEARANCE_M`] from both feet's capsules in the
-    /// stance (where the robot stands before the kick, and the support foot all along).
-    fn ball_clear_of_stance(&self, b: &Point3<f64>) -> bool {
-        self.left_caps.iter().chain(&self.right_caps).all(|c| {
-            let (a, e) = (self.stance[c.link] * c.a, self.stance[c.link] * c.b);
-            segment_distance(&a, &e, b, b) - c.radius - BALL_RADIUS_M >= BALL_CLEARANCE_M
-        })
-    }
 }
 
 /// The ball on the swing's path (module doc, 7): among `swing`'s frames, the one where the
