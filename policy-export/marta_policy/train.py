@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import shlex
 import sys
 import time
@@ -370,6 +371,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="domain randomisation: each episode's world drawn from the [randomize] table of the "
                         "robot config (servos, armature, masses, friction, latency, IMU, ball); evaluate with "
                         "marta eval --randomize")
+    p.add_argument("--ball-goal", type=float, default=None, metavar="M",
+                   help="not in the thesis: after the hit the goal term also pays the ball's travel over M metres "
+                        "(at most 1 more), each step the robot is still up; default: the thesis's goal term")
     p.add_argument("--trainer", choices=["fast", "sb3"], default="fast",
                    help="fast: marta_policy.fastsac (default); sb3: Stable-Baselines3, as kick.onnx was trained")
     p.add_argument("--critic-net", type=int, nargs="+", default=None, help="critic hidden layers (default: --net)")
@@ -389,6 +393,8 @@ def main(argv: list[str] | None = None) -> int:
         args.timeout = LOOP_TIMEOUT_S if args.loop_clip else clip_duration_s(args.reference, p) + args.stand_after
     if not args.timeout > 0:
         p.error(f"--timeout must be positive (got {args.timeout})")
+    if args.ball_goal is not None and not (args.ball_goal > 0 and math.isfinite(args.ball_goal)):
+        p.error(f"--ball-goal must be a positive distance in metres (got {args.ball_goal})")
 
     th.set_num_threads(args.torch_threads)
     out: Path = args.out
@@ -402,6 +408,7 @@ def main(argv: list[str] | None = None) -> int:
         config=str(args.config),
         reference=str(args.reference),
         randomize=args.randomize,
+        ball_goal_m=args.ball_goal,
     )
     venv = MartaVecEnv(args.envs, threads=args.threads, seed=args.seed, **env_kwargs)
     rate = 1.0 / float(venv.native.control_period_s)
@@ -422,6 +429,7 @@ def main(argv: list[str] | None = None) -> int:
         "neutral_start": args.neutral_start,
         "episode": "loop" if args.loop_clip else {"one_pass_then_stand_s": args.stand_after},
         "randomize": args.randomize,
+        "ball_goal_m": args.ball_goal,
         "start_pose": start_pose,
         "reference": str(args.reference),
         "prior": prior.to_dict() if prior else None,

@@ -35,6 +35,7 @@ fn every_term_is_one_at_the_reference_and_falls_with_the_error() {
             let goal = GoalState {
                 ball_start: Point3::new(0.2, 0.0, 0.11),
                 hit: true,
+                ball_travel_m: 0.7,
             };
             let at = reward(&spec, &r, &r, &goal);
             for (name, v) in TERM_NAMES.iter().zip(at.values()) {
@@ -92,6 +93,7 @@ fn goal_term_grows_as_the_toe_nears_the_ball() {
         let goal = GoalState {
             ball_start: toe + Vector3::new(d, 0.0, 0.0),
             hit: false,
+            ball_travel_m: 0.0,
         };
         let g = reward(&spec, &r, &r, &goal).goal;
         assert!(g > last, "goal {g} at {d} m");
@@ -266,8 +268,56 @@ fn presets_parse_and_bad_settings_are_refused() {
         },
         ..EnvConfig::default()
     };
-    let e = KickEnv::new(cfg, reference, bad).unwrap_err().to_string();
+    let e = KickEnv::new(cfg.clone(), reference.clone(), bad)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("0.0125"), "{e}");
+    for d in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let bad = EnvConfig {
+            ball_goal_m: Some(d),
+            ..EnvConfig::default()
+        };
+        let e = KickEnv::new(cfg.clone(), reference.clone(), bad)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("ball_goal_m"), "{d}: {e}");
+    }
+}
+
+#[test]
+fn the_ball_goal_pays_the_travel_after_the_hit_and_only_then() {
+    let (cfg, reference) = setup();
+    let model = RobotModel::new(&cfg).unwrap();
+    let torso = model.link_index("torso").unwrap();
+    let thesis = Preset::Exp01.spec(&cfg);
+    assert_eq!(thesis.ball_goal_m, None, "no preset has the travel goal");
+    let spec = marta_sim::env::RewardSpec {
+        ball_goal_m: Some(1.0),
+        ..thesis.clone()
+    };
+    let r = reference_state(&model, &reference, Compare::Angles, torso, 0.3);
+    let toe = r.points[marta_sim::motion::keypoints::Keypoint::RightToe.index()];
+    let at = |hit: bool, travel: f64, spec: &marta_sim::env::RewardSpec| {
+        let goal = GoalState {
+            ball_start: toe + Vector3::new(0.2, 0.0, 0.0),
+            hit,
+            ball_travel_m: travel,
+        };
+        reward(spec, &r, &r, &goal)
+    };
+    // Before the hit the travel does not count (a ball rolled by anything else).
+    assert_eq!(at(false, 0.5, &spec).goal, at(false, 0.5, &thesis).goal);
+    // After it: 1 plus the travel over the goal distance, at most 2; the thesis's 1 without.
+    let mut last = 0.0;
+    for (travel, want) in [(0.0, 1.0), (0.25, 1.25), (0.5, 1.5), (1.0, 2.0), (3.0, 2.0)] {
+        let g = at(true, travel, &spec);
+        assert!((g.goal - want).abs() < 1e-12, "{travel} m: {}", g.goal);
+        assert!(g.total >= last, "the total never falls with the travel");
+        last = g.total;
+        assert_eq!(at(true, travel, &thesis).goal, 1.0);
+    }
+    let wsum: f64 = spec.weights.values().iter().sum();
+    assert!((at(true, 1.0, &spec).total - (wsum + spec.weights.goal)).abs() < 1e-12);
 }
 
 #[test]

@@ -91,6 +91,7 @@ fn load(
     noise: bool,
     stand_after_s: Option<f64>,
     randomize: bool,
+    ball_goal_m: Option<f64>,
 ) -> PyResult<Loaded> {
     let preset = Preset::parse(preset).ok_or_else(|| {
         let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
@@ -116,6 +117,7 @@ fn load(
         neutral_start_prob,
         stand_after_s,
         randomize,
+        ball_goal_m,
         sim: if noise {
             SimConfig::default()
         } else {
@@ -221,9 +223,11 @@ fn vec2<T: numpy::Element>(py: Python<'_>, v: Vec<T>, cols: usize) -> Bound<'_, 
 ///
 /// `KickEnv(config=None, reference=None, preset="EXP-01", control_period_s=None,
 /// timeout_s=20.0, rsi=True, fall_fraction=None, neutral_start_prob=0.0, torque_scale=None,
-/// noise=True, stand_after_s=None)`; `fall_fraction=None` is the config's `[safety]
-/// fall_height_fraction`; `stand_after_s=None` loops the clip over the episode, a number
-/// makes the deployed kick's episode (one pass, then that many seconds of standing).
+/// noise=True, stand_after_s=None, randomize=False, ball_goal_m=None)`; `fall_fraction=None`
+/// is the config's `[safety] fall_height_fraction`; `stand_after_s=None` loops the clip over
+/// the episode, a number makes the deployed kick's episode (one pass, then that many seconds
+/// of standing); `ball_goal_m`, a distance, adds the ball's travel over it (at most 1) to
+/// the goal term after the hit (`marta_sim::env::RewardSpec::ball_goal_m`).
 /// `config`/`reference` default to `$MARTA_CONFIG`/`$MARTA_REFERENCE`, else the
 /// repository's `firmware-config/marta.toml` and `sim/data/motion/kick_ref.json`.
 /// `control_period_s`/`torque_scale` default to the preset's; `noise=False` removes the
@@ -250,7 +254,7 @@ impl PyKickEnv {
 #[pymethods]
 impl PyKickEnv {
     #[new]
-    #[pyo3(signature = (config=None, reference=None, preset="EXP-01", control_period_s=None, timeout_s=20.0, rsi=true, fall_fraction=None, neutral_start_prob=0.0, torque_scale=None, noise=true, stand_after_s=None, randomize=false))]
+    #[pyo3(signature = (config=None, reference=None, preset="EXP-01", control_period_s=None, timeout_s=20.0, rsi=true, fall_fraction=None, neutral_start_prob=0.0, torque_scale=None, noise=true, stand_after_s=None, randomize=false, ball_goal_m=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -266,6 +270,7 @@ impl PyKickEnv {
         noise: bool,
         stand_after_s: Option<f64>,
         randomize: bool,
+        ball_goal_m: Option<f64>,
     ) -> PyResult<Self> {
         let l = load(
             config,
@@ -280,6 +285,7 @@ impl PyKickEnv {
             noise,
             stand_after_s,
             randomize,
+            ball_goal_m,
         )?;
         let env = py
             .detach(|| KickEnv::new(l.cfg, l.reference, l.ec))
@@ -516,7 +522,7 @@ pub struct PyVecKickEnv {
 #[pymethods]
 impl PyVecKickEnv {
     #[new]
-    #[pyo3(signature = (num_envs, threads=2, config=None, reference=None, preset="EXP-01", control_period_s=None, timeout_s=20.0, rsi=true, fall_fraction=None, neutral_start_prob=0.0, torque_scale=None, noise=true, stand_after_s=None, randomize=false))]
+    #[pyo3(signature = (num_envs, threads=2, config=None, reference=None, preset="EXP-01", control_period_s=None, timeout_s=20.0, rsi=true, fall_fraction=None, neutral_start_prob=0.0, torque_scale=None, noise=true, stand_after_s=None, randomize=false, ball_goal_m=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -534,6 +540,7 @@ impl PyVecKickEnv {
         noise: bool,
         stand_after_s: Option<f64>,
         randomize: bool,
+        ball_goal_m: Option<f64>,
     ) -> PyResult<Self> {
         if num_envs == 0 {
             return Err(PyValueError::new_err("num_envs must be at least 1"));
@@ -554,6 +561,7 @@ impl PyVecKickEnv {
             noise,
             stand_after_s,
             randomize,
+            ball_goal_m,
         )?;
         let env = py
             .detach(|| VecKickEnv::new(l.cfg.clone(), l.reference.clone(), l.ec.clone(), num_envs, threads))

@@ -328,6 +328,19 @@ def test_randomize_draws_one_world_per_seed():
     assert actor.shape == (2, marta_sim.OBS_SIZE)
 
 
+def test_ball_goal_reaches_the_reward_and_bad_distances_are_refused():
+    # ``ball_goal_m`` reaches the Rust reward: before the hit it changes nothing (the first
+    # steps of an episode from the standing start), and a distance that is not positive and
+    # finite is refused with its name.
+    plain, goal = MartaKickEnv(), MartaKickEnv(ball_goal_m=1.0)
+    obs_p, rew_p, _ = rollout(plain, seed=3, steps=20)
+    obs_g, rew_g, _ = rollout(goal, seed=3, steps=20)
+    assert np.array_equal(obs_p, obs_g) and np.array_equal(rew_p, rew_g)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="ball_goal_m"):
+            marta_sim._native.VecKickEnv(1, threads=1, ball_goal_m=bad)
+
+
 def test_rgb_array_render_draws_the_robot_the_ball_and_the_ghost():
     env = MartaKickEnv(render_mode="rgb_array", render_panel=160)
     assert "rgb_array" in env.metadata["render_modes"] and env.metadata["render_fps"] > 0

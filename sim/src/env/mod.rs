@@ -114,6 +114,9 @@ pub struct EnvConfig {
     /// Domain randomisation: each episode's world drawn from the robot config's
     /// `[randomize]` table and the episode's simulator seed ([`crate::randomize`]).
     pub randomize: bool,
+    /// The reward's ball-travel goal, m ([`RewardSpec::ball_goal_m`]); `None`: the
+    /// thesis's goal term.
+    pub ball_goal_m: Option<f64>,
     /// The simulator (its seed, torque scale and ball position are set per episode).
     pub sim: SimConfig,
 }
@@ -130,6 +133,7 @@ impl Default for EnvConfig {
             neutral_start_prob: 0.0,
             stand_after_s: None,
             randomize: false,
+            ball_goal_m: None,
             sim: SimConfig::default(),
         }
     }
@@ -245,7 +249,15 @@ impl KickEnv {
                 model.links.len()
             )));
         }
-        let spec = ec.preset.spec(&cfg);
+        if let Some(d) = ec.ball_goal_m {
+            if !(d > 0.0 && d.is_finite()) {
+                return Err(EnvError::Invalid(format!("ball_goal_m {d} must be finite and > 0")));
+            }
+        }
+        let spec = RewardSpec {
+            ball_goal_m: ec.ball_goal_m,
+            ..ec.preset.spec(&cfg)
+        };
         let period_s = ec.control_period_s.unwrap_or(spec.control_period_s);
         let steps = period_s / ec.sim.physics_dt_s;
         if !(period_s > 0.0 && (steps - steps.round()).abs() < 1e-6 && steps.round() >= 1.0) {
@@ -571,6 +583,7 @@ impl KickEnv {
         let goal = GoalState {
             ball_start: self.ball_start,
             hit: self.info.hit,
+            ball_travel_m: self.info.ball_travel_m,
         };
         let terms = reward::reward(&self.spec, &robot_state, &reference, &goal);
         self.info.terms = terms;

@@ -21,6 +21,9 @@
 //! * "Unlimited torque" (EXP-02..04, CoppeliaSim's maximum) is 10x the stall torque here.
 //! * The goal error is the squared distance from the right toe key point to the ball's
 //!   start centre; after the ball has moved (a hit) the goal term is 1 to the episode end.
+//! * Not in the thesis, off in every preset: [`RewardSpec::ball_goal_m`] adds to the goal
+//!   term after the hit the ball's travel over that distance (at most 1), so that the
+//!   reward pays how far the ball goes, each step the robot is still up after the kick.
 
 use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
@@ -144,6 +147,7 @@ impl Preset {
             joint_weights: std::array::from_fn(|j| g.of_joint(&cfg.joints[j].name)),
             chest_weight: g.chest,
             point_weights: std::array::from_fn(|i| g.of_point(Keypoint::ALL[i])),
+            ball_goal_m: None,
         }
     }
 }
@@ -243,6 +247,11 @@ pub struct RewardSpec {
     pub chest_weight: f64,
     /// `J_wn` per key point, Procedure-2.
     pub point_weights: [f64; KEYPOINT_COUNT],
+    /// `None` (every preset): the thesis's goal term, 1 after the hit. `Some(d)`: after the
+    /// hit the goal term is `1 + min(travel / d, 1)`, the ball's horizontal travel from its
+    /// start over `d` m, so the term keeps rising until the ball has gone `d` (it never
+    /// falls below the thesis's 1, so touching the ball is never worse than not).
+    pub ball_goal_m: Option<f64>,
 }
 
 /// The kinematic state the reward compares, for the robot or for the reference.
@@ -275,6 +284,8 @@ pub struct GoalState {
     pub ball_start: nalgebra::Point3<f64>,
     /// The ball has been hit (moved) in this episode.
     pub hit: bool,
+    /// The ball's horizontal distance from its start, m.
+    pub ball_travel_m: f64,
 }
 
 /// One step's reward, per term.
@@ -345,9 +356,11 @@ pub fn reward(spec: &RewardSpec, robot: &BodyState, reference: &BodyState, goal:
         .sum();
     // Eq. 42.
     let com_err = (reference.com_vel - robot.com_vel).norm_squared();
-    // Eq. 44-45.
+    // Eq. 44-45 (and the optional travel, [`RewardSpec::ball_goal_m`]).
     let goal_r = if goal.hit {
-        1.0
+        1.0 + spec
+            .ball_goal_m
+            .map_or(0.0, |d| (goal.ball_travel_m / d).clamp(0.0, 1.0))
     } else {
         let toe = robot.points[Keypoint::RightToe.index()];
         (-s.goal * (goal.ball_start - toe).norm_squared()).exp()

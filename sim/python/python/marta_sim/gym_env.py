@@ -48,7 +48,8 @@ class MartaKickEnv(gymnasium.Env):
         **kwargs: forwarded to :class:`marta_sim.KickEnv`: ``config``, ``reference``,
             ``control_period_s``, ``timeout_s``, ``rsi``, ``fall_fraction``,
             ``torque_scale``, ``noise``, ``randomize`` (domain randomisation: each
-            episode's world drawn from the ``[randomize]`` table of ``marta.toml``).
+            episode's world drawn from the ``[randomize]`` table of ``marta.toml``),
+            ``ball_goal_m`` (the goal term also pays the ball's travel after the hit).
     """
 
     metadata = {"render_modes": ["rgb_array"]}
