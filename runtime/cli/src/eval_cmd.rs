@@ -40,7 +40,8 @@ pub struct EvalArgs {
     /// The robot configuration.
     #[arg(long, default_value_os_t = crate::paths::default_config())]
     pub config: PathBuf,
-    /// The reference motion the policy imitates (ball position, pose and ankle errors).
+    /// The reference motion the policy imitates (pose and ankle errors; the ball is where
+    /// the policy's contract puts it).
     /// Default: the shipped reference (`sim/data/motion/*_ref.json`) of the policy's clip.
     #[arg(long)]
     pub reference: Option<PathBuf>,
@@ -345,7 +346,11 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     }
     if let Some(dir) = &a.plots {
         let ref_track = reference_track(&reference, tracks.first(), period_s, seconds);
-        plots(dir, &summary, &tracks, &ref_track, &reference, &probe)?;
+        // The ball where the episodes put it: the policy's contract offset from the standing
+        // right ankle (a reference's own ball may sit elsewhere: same motion, other placement).
+        let ankle = marta_sim::robot::right_ankle_standing(&model, &cfg);
+        let ball: [f64; 3] = std::array::from_fn(|i| ankle[i] + contract.ball_offset_m[i]);
+        plots(dir, &summary, &tracks, &ref_track, ball, &probe)?;
         if !a.json {
             println!("plots in {}", dir.display());
         }
@@ -619,12 +624,11 @@ fn plots(
     s: &EvalSummary,
     tracks: &[Track],
     ref_track: &Track,
-    reference: &ReferenceMotion,
+    ball: [f64; 3],
     probe: &EvalProbe,
 ) -> anyhow::Result<()> {
     crate::plot::register_font()?;
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let ball = reference.meta.retarget.ball_m;
     let e = |name: &str| {
         let p = dir.join(name);
         move |err: Box<dyn std::error::Error>| anyhow::anyhow!("drawing {}: {err}", p.display())
