@@ -329,13 +329,32 @@ def test_randomize_draws_one_world_per_seed():
 
 
 def test_ball_goal_reaches_the_reward_and_bad_distances_are_refused():
-    # ``ball_goal_m`` reaches the Rust reward: before the hit it changes nothing (the first
-    # steps of an episode from the standing start), and a distance that is not positive and
-    # finite is refused with its name.
-    plain, goal = MartaKickEnv(), MartaKickEnv(ball_goal_m=1.0)
-    obs_p, rew_p, _ = rollout(plain, seed=3, steps=20)
-    obs_g, rew_g, _ = rollout(goal, seed=3, steps=20)
-    assert np.array_equal(obs_p, obs_g) and np.array_equal(rew_p, rew_g)
+    # ``ball_goal_m`` reaches the Rust reward and nothing else: stepped in lockstep with the
+    # same actions, the worlds stay the same; before the hit the goal term is the thesis's,
+    # after it 1 + min(travel / d, 1) against the thesis's 1. A distance that is not positive
+    # and finite is refused with its name.
+    plain, goal = MartaKickEnv(), MartaKickEnv(ball_goal_m=0.5)
+    rng = np.random.default_rng(7)
+    obs_p, _ = plain.reset(seed=3)
+    obs_g, _ = goal.reset(seed=3)
+    hits, steps = 0, 0
+    for _ in range(60):
+        steps += 1
+        a = rng.uniform(-1, 1, size=marta_sim.ACTION_SIZE).astype(np.float32)
+        obs_p, _, term_p, trunc_p, info_p = plain.step(a)
+        obs_g, _, term_g, trunc_g, info_g = goal.step(a)
+        assert np.array_equal(obs_p, obs_g) and (term_p, trunc_p) == (term_g, trunc_g)
+        assert info_p["hit"] == info_g["hit"] and info_p["ball_travel_m"] == info_g["ball_travel_m"]
+        if info_g["hit"]:
+            hits += 1
+            assert info_p["r_goal"] == 1.0
+            want = 1.0 + min(info_g["ball_travel_m"] / 0.5, 1.0)
+            assert abs(info_g["r_goal"] - want) < 1e-9, (info_g["r_goal"], want)
+        else:
+            assert info_g["r_goal"] == info_p["r_goal"]
+        if term_p or trunc_p:
+            break
+    assert 0 < hits < steps, "the random actions of seed 3 never hit the ball: both branches must run"
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="ball_goal_m"):
             marta_sim._native.VecKickEnv(1, threads=1, ball_goal_m=bad)
