@@ -354,7 +354,7 @@ def test_ball_goal_reaches_the_reward_and_bad_distances_are_refused():
             assert info_g["r_goal"] == info_p["r_goal"]
         if term_p or trunc_p:
             break
-    assert 0 < hits < steps, "the random actions of seed 3 never hit the ball: both branches must run"
+    assert 0 < hits < steps, f"{hits} of {steps} steps after the hit: both branches must run"
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="ball_goal_m"):
             marta_sim._native.VecKickEnv(1, threads=1, ball_goal_m=bad)
