@@ -584,7 +584,7 @@ impl SimRobot {
             // The contract's frame: from the right ankle standing in the neutral pose
             // (wherever this reset puts the robot), lifted as the robot is (0.5 mm).
             let [x, y, z] = sim.ball_offset_m;
-            let at = right_ankle_standing(&self.model, &self.cfg) + Vector3::new(x, y, z + 0.0005);
+            let at = ball_at_offset(&self.model, &self.cfg, [x, y, z + 0.0005]);
             // No damping: the rolling resistance acts on the ground only (`step`).
             let b = world.bodies.insert(
                 RigidBodyBuilder::dynamic()
@@ -1054,6 +1054,12 @@ pub fn right_ankle_standing(model: &RobotModel, cfg: &RobotConfig) -> Vector3<f6
 pub fn ball_offset_at(model: &RobotModel, cfg: &RobotConfig, [x, y]: [f64; 2]) -> [f64; 3] {
     let a = right_ankle_standing(model, cfg);
     [x - a.x, y - a.y, BALL_RADIUS_M - a.z]
+}
+
+/// The ball centre, world, m, of the contract's ball offset `offset` (from the right ankle
+/// standing in the neutral pose): the inverse of [`ball_offset_at`].
+pub fn ball_at_offset(model: &RobotModel, cfg: &RobotConfig, offset: [f64; 3]) -> Vector3<f64> {
+    right_ankle_standing(model, cfg) + Vector3::from(offset)
 }
 
 /// The servos of `cfg` for the settings `sim`: stall torque times

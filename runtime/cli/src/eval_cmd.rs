@@ -348,9 +348,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         let ref_track = reference_track(&reference, tracks.first(), period_s, seconds);
         // The ball where the episodes put it: the policy's contract offset from the standing
         // right ankle (a reference's own ball may sit elsewhere: same motion, other placement).
-        let ankle = marta_sim::robot::right_ankle_standing(&model, &cfg);
-        let ball: [f64; 3] = std::array::from_fn(|i| ankle[i] + contract.ball_offset_m[i]);
-        plots(dir, &summary, &tracks, &ref_track, ball, &probe)?;
+        let ball = marta_sim::robot::ball_at_offset(&model, &cfg, contract.ball_offset_m);
+        plots(dir, &summary, &tracks, &ref_track, ball.into(), &probe)?;
         if !a.json {
             println!("plots in {}", dir.display());
         }
