@@ -202,6 +202,114 @@ fn joint_limits_and_servo_speeds_hold_on_every_frame() {
     }
 }
 
+/// `BalanceOptions::strike_speed_fraction` raises the joint-speed bound from the lift-off's
+/// end to the human's kick instant (the strike; with `BallPlacement::KickInstant` the
+/// reference's strike time) and nowhere else: the weight shift is the same frame for
+/// frame, the strike's joints move faster than the default bound allows, every joint
+/// stays under the raised bound through the strike and under `SPEED_FRACTION` outside
+/// it, and the lift-off's end to the strike takes less time (the DeepMimic kick, whose
+/// human strike is faster than the default bound). Out-of-range fractions and
+/// arm weights are refused with their name and value.
+#[test]
+fn a_faster_strike_bound_speeds_up_the_strike_and_nothing_else() {
+    let clip = deepmimic::kick_clip();
+    let (cfg, model, slow) = balanced(&clip);
+    let opts = BalanceOptions {
+        strike_speed_fraction: 0.7,
+        ..BalanceOptions::default()
+    };
+    let fast = retarget_balanced(&clip, &cfg, &model, &opts).unwrap();
+    let info = |b: &Balanced| b.reference.meta.retarget.balance.clone().unwrap();
+    let (si, fi) = (info(&slow), info(&fast));
+    assert_eq!(
+        (si.speed_fraction, si.strike_speed_fraction),
+        (SPEED_FRACTION, SPEED_FRACTION)
+    );
+    assert_eq!((fi.speed_fraction, fi.strike_speed_fraction), (SPEED_FRACTION, 0.7));
+    assert!(fi.max_speed_ratio <= 1.0 + 1e-9, "{}", fi.max_speed_ratio);
+    // The shift-in is the same.
+    let (sf, ff) = (slow.reference.frames(), fast.reference.frames());
+    let shift = sf.iter().take_while(|f| f.t_s <= si.phase_ends_s[0]).count();
+    assert!(shift > 10);
+    for (a, b) in sf[..shift].iter().zip(&ff[..shift]) {
+        assert_eq!((a.t_s, a.q), (b.t_s, b.q));
+    }
+    // The bounds, per interval.
+    let (lift_end, strike) = (fi.handover_s[0][1], fast.reference.meta.retarget.strike_time_s);
+    let mut over_default = 0;
+    for w in ff.windows(2) {
+        let dt = w[1].t_s - w[0].t_s;
+        let in_strike = w[0].t_s >= lift_end - 1e-9 && w[1].t_s <= strike + 1e-9;
+        let f = if in_strike { 0.7 } else { SPEED_FRACTION };
+        for (j, joint) in cfg.joints.iter().enumerate() {
+            let v = (w[1].q[j] - w[0].q[j]).abs() / dt;
+            let bound = f * joint.motor.no_load_speed_rad_s;
+            assert!(
+                v <= bound * (1.0 + 1e-9),
+                "{} at {} s moves at {v:.2} rad/s, bound {bound:.2}",
+                joint.name,
+                w[0].t_s
+            );
+            if v > SPEED_FRACTION * joint.motor.no_load_speed_rad_s * 1.05 {
+                assert!(in_strike);
+                over_default += 1;
+            }
+        }
+    }
+    assert!(
+        over_default > 0,
+        "no joint of the strike moves faster than the default bound"
+    );
+    let strike_s = |b: &Balanced| b.reference.meta.retarget.strike_time_s - info(b).handover_s[0][1];
+    assert!(
+        strike_s(&fast) < 0.8 * strike_s(&slow),
+        "lift-off to strike {:.3} s against {:.3} s",
+        strike_s(&fast),
+        strike_s(&slow)
+    );
+    // Refused.
+    for (o, what) in [
+        (
+            BalanceOptions {
+                strike_speed_fraction: 0.0,
+                ..opts.clone()
+            },
+            "strike speed fraction 0",
+        ),
+        (
+            BalanceOptions {
+                strike_speed_fraction: 1.5,
+                ..opts.clone()
+            },
+            "strike speed fraction 1.5",
+        ),
+        (
+            BalanceOptions {
+                strike_speed_fraction: f64::NAN,
+                ..opts.clone()
+            },
+            "strike speed fraction NaN",
+        ),
+        (
+            BalanceOptions {
+                arm_weight: -0.1,
+                ..opts.clone()
+            },
+            "arm weight -0.1",
+        ),
+        (
+            BalanceOptions {
+                arm_weight: f64::INFINITY,
+                ..opts.clone()
+            },
+            "arm weight inf",
+        ),
+    ] {
+        let e = retarget_balanced(&clip, &cfg, &model, &o).unwrap_err().to_string();
+        assert!(e.contains(what), "{e}");
+    }
+}
+
 #[test]
 fn support_foot_stays_fixed_and_flat_the_com_inside_the_pads_and_the_legs_apart() {
     for clip in clips() {

@@ -32,7 +32,7 @@ use marta_sim::motion::{self, ReferenceMotion};
 use serde::Serialize;
 
 use crate::load_config;
-use crate::motion_cmd::{retarget_with, BallArg, KickFootArg, MethodArg};
+use crate::motion_cmd::{retarget_with, BalanceArgs, KickFootArg, MethodArg};
 
 /// `marta motion from-video`
 #[derive(Debug, Args)]
@@ -51,9 +51,8 @@ pub struct FromVideoArgs {
     /// kick is mirrored.
     #[arg(long, value_enum, default_value_t = KickFootArg::Auto)]
     kick_foot: KickFootArg,
-    /// Where the ball is placed (`balanced` only; default kick-instant).
-    #[arg(long, value_enum)]
-    ball: Option<BallArg>,
+    #[command(flatten)]
+    balance: BalanceArgs,
     /// Write a contact sheet (key frames: the video with its 2D landmarks, the human's 3D
     /// skeleton, Marta's retargeted pose) into this folder.
     #[arg(long)]
@@ -293,7 +292,7 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
         mirror: a.kick_foot.mirror(),
         ..motion::RetargetOptions::default()
     };
-    let r: ReferenceMotion = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot(), a.ball)?;
+    let r: ReferenceMotion = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot(), &a.balance)?;
     t.retarget_s = t0.elapsed().as_secs_f64();
 
     let t0 = Instant::now();

@@ -120,6 +120,47 @@ enum MirrorArg {
     Always,
 }
 
+/// The balanced retarget's options (`marta motion retarget`, `marta motion from-video`).
+#[derive(Debug, Clone, Args)]
+pub(crate) struct BalanceArgs {
+    /// Where the ball is placed (`balanced` only; default kick-instant).
+    #[arg(long, value_enum)]
+    ball: Option<BallArg>,
+    /// The joint-speed bound through the strike (lift-off's end to the human's kick
+    /// instant), a fraction of each servo's no-load speed in [0.05, 1] (`balanced` only;
+    /// default 0.35, the bound of every phase).
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.05, 1.0))]
+    strike_speed: Option<f64>,
+    /// How strongly the arms follow the human's through the swing, in [0, 10] (`balanced`
+    /// only; default 0.2; 0: they stay near the neutral pose).
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::args::f64_in(0.0, 10.0))]
+    arm_weight: Option<f64>,
+}
+
+impl BalanceArgs {
+    /// The first balanced-only option given, by its flag.
+    fn given(&self) -> Option<&'static str> {
+        [
+            (self.ball.is_some(), "--ball"),
+            (self.strike_speed.is_some(), "--strike-speed"),
+            (self.arm_weight.is_some(), "--arm-weight"),
+        ]
+        .into_iter()
+        .find_map(|(given, flag)| given.then_some(flag))
+    }
+
+    fn options(&self, procedure: Procedure, kick_foot: motion::events::KickFoot) -> motion::balance::BalanceOptions {
+        let d = motion::balance::BalanceOptions::default();
+        motion::balance::BalanceOptions {
+            procedure,
+            kick_foot,
+            ball: self.ball.map_or(d.ball, BallArg::placement),
+            strike_speed_fraction: self.strike_speed.unwrap_or(d.strike_speed_fraction),
+            arm_weight: self.arm_weight.unwrap_or(d.arm_weight),
+        }
+    }
+}
+
 /// `marta motion retarget`
 #[derive(Debug, Args)]
 pub struct RetargetArgs {
@@ -161,9 +202,8 @@ pub struct RetargetArgs {
     /// The kicking foot (`balanced`): found from the motion, or given.
     #[arg(long, value_enum, default_value_t = KickFootArg::Auto)]
     kick_foot: KickFootArg,
-    /// Where the ball is placed (`balanced` only; default kick-instant).
-    #[arg(long, value_enum)]
-    ball: Option<BallArg>,
+    #[command(flatten)]
+    balance: BalanceArgs,
     /// Where to write the reference.
     #[arg(long)]
     out: PathBuf,
@@ -357,24 +397,22 @@ pub(crate) fn retarget_with(
     model: &RobotModel,
     opts: &motion::RetargetOptions,
     kick_foot: motion::events::KickFoot,
-    ball: Option<BallArg>,
+    balance: &BalanceArgs,
 ) -> anyhow::Result<ReferenceMotion> {
     Ok(match method {
-        MethodArg::Ik if ball.is_some() => {
-            return Err(crate::exit::with(
-                crate::exit::Status::Usage,
-                anyhow::anyhow!(
-                    "--ball places the balanced retarget's ball: give --method balanced, or leave --ball out"
-                ),
-            ))
+        MethodArg::Ik => {
+            if let Some(flag) = balance.given() {
+                return Err(crate::exit::with(
+                    crate::exit::Status::Usage,
+                    anyhow::anyhow!(
+                        "{flag} is an option of the balanced retarget: give --method balanced, or leave {flag} out"
+                    ),
+                ));
+            }
+            motion::retarget(clip, cfg, model, opts)?
         }
-        MethodArg::Ik => motion::retarget(clip, cfg, model, opts)?,
         MethodArg::Balanced => {
-            let o = motion::balance::BalanceOptions {
-                procedure: opts.procedure,
-                kick_foot,
-                ball: ball.unwrap_or(BallArg::KickInstant).placement(),
-            };
+            let o = balance.options(opts.procedure, kick_foot);
             motion::balance::retarget_balanced(clip, cfg, model, &o)?.reference
         }
     })
@@ -414,7 +452,7 @@ fn retarget(a: RetargetArgs) -> anyhow::Result<()> {
         },
         ..motion::RetargetOptions::default()
     };
-    let r = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot(), a.ball)?;
+    let r = retarget_with(a.method, &clip, &cfg, &model, &opts, a.kick_foot.foot(), &a.balance)?;
     r.save(&a.out)?;
     let info = &r.meta.retarget;
     let clamped: Vec<(String, usize, f64)> = cfg

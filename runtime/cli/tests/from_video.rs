@@ -178,6 +178,24 @@ fn a_committed_landmark_file_becomes_the_same_reference_without_the_pose_model()
         "{err}"
     );
     assert!(!refused.exists());
+    for (args, says) in [
+        (
+            &["--method", "ik", "--strike-speed", "0.5"][..],
+            "--strike-speed is an option of the balanced retarget",
+        ),
+        (
+            &["--method", "ik", "--arm-weight", "0.1"][..],
+            "--arm-weight is an option of the balanced retarget",
+        ),
+        (&["--strike-speed", "1.5"][..], "1.5"),
+        (&["--arm-weight", "-1"][..], "-1"),
+    ] {
+        let o = run(&refused, args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(says) && err.trim().lines().count() == 1, "{args:?}: {err}");
+        assert!(!refused.exists());
+    }
     // `--method ik`: the per-joint copy of every frame, the human's own timing, no gains.
     let ik = dir.path().join("ik.json");
     let o = from_landmarks(&ik, &["--method", "ik", "--json"]);

@@ -171,13 +171,16 @@ const W_SMOOTH: f64 = 1.5;
 const W_TOE: f64 = 8.0;
 const W_STRIKE: f64 = 200.0;
 const W_LEVEL: f64 = 2.0;
-const W_ARM: f64 = 0.2;
 const W_POSTURE: f64 = 0.05;
 /// The pull to the neutral pose at the end of the shift back.
 const W_NEUTRAL: f64 = 50.0;
 const W_TOES: f64 = 5.0;
 const LM_ITERATIONS: usize = 100;
 const NV: usize = JOINT_COUNT + 6;
+
+/// The default weight of the human's arm directions in the swing ([`BalanceOptions::
+/// arm_weight`]), per unit vector.
+pub const ARM_WEIGHT: f64 = 0.2;
 
 /// Options of [`retarget_balanced`].
 #[derive(Debug, Clone, PartialEq)]
@@ -188,6 +191,18 @@ pub struct BalanceOptions {
     pub kick_foot: KickFoot,
     /// Where the ball is placed on the swing.
     pub ball: BallPlacement,
+    /// The joint-speed bound through the strike (from the lift-off's end to the human's
+    /// kick instant), a fraction of each servo's no-load speed in (0, 1]; every other
+    /// phase, the follow-through included, keeps [`SPEED_FRACTION`]. Higher: a faster
+    /// strike, less torque left at the servos' speed (the torque-speed line).
+    pub strike_speed_fraction: f64,
+    /// How strongly Marta's arms follow the human's through the swing (the weight of the
+    /// upper and lower arm directions, >= 0; 0: the arms stay near the neutral pose).
+    /// The arms counter the swing leg; how much they should is measured, not known:
+    /// 6_freekick open-loop with `--ball fastest-low`, seeds 0-19, strike bound 0.45:
+    /// 0.05 -> 85 % upright, 0.1 -> 100 %, 0.15 -> 100 %, 0.2 -> 10 %, 0.4 -> 20 %; at the
+    /// bound 0.35: 0 -> 0 %, 0.1 -> 100 %, 0.2 -> 98 % (50 seeds), 0.4 -> 20 %.
+    pub arm_weight: f64,
 }
 
 impl Default for BalanceOptions {
@@ -196,6 +211,8 @@ impl Default for BalanceOptions {
             procedure: Procedure::One,
             kick_foot: KickFoot::Auto,
             ball: BallPlacement::KickInstant,
+            strike_speed_fraction: SPEED_FRACTION,
+            arm_weight: ARM_WEIGHT,
         }
     }
 }
@@ -232,6 +249,14 @@ pub struct BalanceInfo {
     pub shift_time_scale: f64,
     /// The joint-speed bound: this fraction of the no-load speed.
     pub speed_fraction: f64,
+    /// The joint-speed bound through the strike (`BalanceOptions::
+    /// strike_speed_fraction`; files written before it had [`SPEED_FRACTION`] there too).
+    #[serde(default = "default_speed_fraction")]
+    pub strike_speed_fraction: f64,
+    /// The arms' weight (`BalanceOptions::arm_weight`; [`ARM_WEIGHT`] in files written
+    /// before it).
+    #[serde(default = "default_arm_weight")]
+    pub arm_weight: f64,
     /// Largest joint speed over its bound after time scaling (<= 1).
     pub max_speed_ratio: f64,
     /// The CoM margin asked for, m.
@@ -801,8 +826,17 @@ impl Rig {
     }
 }
 
-/// Joint speed over its bound between two states `dt` seconds apart.
-type SpeedRatio<'a> = &'a dyn Fn(&[f64; NV], &[f64; NV], f64) -> f64;
+fn default_speed_fraction() -> f64 {
+    SPEED_FRACTION
+}
+
+fn default_arm_weight() -> f64 {
+    ARM_WEIGHT
+}
+
+/// Joint speed over its bound over the interval ending at frame `i`, between two states
+/// `dt` seconds apart.
+type SpeedRatio<'a> = &'a dyn Fn(usize, &[f64; NV], &[f64; NV], f64) -> f64;
 
 /// Retime `frames` in place so that no joint exceeds its speed bound: every interval is
 /// stretched by its own ratio `ratio(prev, next, dt)` (joint speed over its bound; 1 if
@@ -828,7 +862,7 @@ fn retime(frames: &mut [Frame], ratio: SpeedRatio<'_>) -> Result<[f64; 3], Strin
             if i == 0 {
                 1.0
             } else {
-                ratio(&frames[i - 1].x, &frames[i].x, dt[i]).max(1.0)
+                ratio(i, &frames[i - 1].x, &frames[i].x, dt[i]).max(1.0)
             }
         })
         .collect();
@@ -907,6 +941,14 @@ pub fn retarget_balanced(
         clip: clip.id.clone(),
         message: m,
     };
+    let f = opts.strike_speed_fraction;
+    if !(f > 0.0 && f <= 1.0) {
+        return Err(fail(format!("strike speed fraction {f}: not in (0, 1]")));
+    }
+    let w = opts.arm_weight;
+    if !(w.is_finite() && w >= 0.0) {
+        return Err(fail(format!("arm weight {w}: not finite and >= 0")));
+    }
     let (lift, kick, land) = (ev.lift_frame, ev.kick_frame, ev.land_frame);
 
     // Scale and line of play.
@@ -1043,7 +1085,7 @@ pub fn retarget_balanced(
         for d in dirs.iter_mut() {
             d.2 = limit_tilt(&d.2, TORSO_MAX_TILT_RAD);
         }
-        dirs.extend(human_dirs(&placed, &ARM_DIRS, W_ARM));
+        dirs.extend(human_dirs(&placed, &ARM_DIRS, opts.arm_weight));
         dirs.extend(human_dirs(&placed, &SWING_DIRS, W_DIR));
         let mut pts = placed;
         pts[Keypoint::RightAnkle.index()] = ankle;
@@ -1184,10 +1226,20 @@ pub fn retarget_balanced(
     }
 
     // Times: each interval slowed by what its fastest joint needs to stay under
-    // SPEED_FRACTION of its no-load speed (retime).
-    let ratio = |a: &[f64; NV], b: &[f64; NV], dt: f64| -> f64 {
+    // SPEED_FRACTION of its no-load speed (retime), the strike's intervals (after the
+    // lift-off's last frame, up to the human's kick instant) under strike_speed_fraction.
+    let kick_index = out
+        .iter()
+        .position(|o| o.source == Some(kick))
+        .expect("the kick frame is a swing frame");
+    let ratio = |i: usize, a: &[f64; NV], b: &[f64; NV], dt: f64| -> f64 {
+        let f = if i > lift_end && i <= kick_index {
+            opts.strike_speed_fraction
+        } else {
+            SPEED_FRACTION
+        };
         (0..JOINT_COUNT)
-            .map(|j| (b[j] - a[j]).abs() / dt / (SPEED_FRACTION * rig.no_load[j]))
+            .map(|j| (b[j] - a[j]).abs() / dt / (f * rig.no_load[j]))
             .fold(0.0, f64::max)
     };
     let seg_scale = retime(&mut out, &ratio).map_err(fail)?;
@@ -1196,14 +1248,9 @@ pub fn retarget_balanced(
     let swing_first = n_in + 1;
     let swing_last = out.iter().rposition(|o| o.seg == 1).expect("single-support frames");
     let swing_range = swing_first..(swing_last + 1);
-    let max_speed_ratio = out
-        .windows(2)
-        .map(|w| ratio(&w[0].x, &w[1].x, w[1].t - w[0].t))
+    let max_speed_ratio = (1..out.len())
+        .map(|i| ratio(i, &out[i - 1].x, &out[i].x, out[i].t - out[i - 1].t))
         .fold(0.0, f64::max);
-    let kick_index = out
-        .iter()
-        .position(|o| o.source == Some(kick))
-        .expect("the kick frame is a swing frame");
     let out: Vec<(f64, [f64; NV], KeypointFrame, bool)> =
         out.into_iter().map(|o| (o.t, o.x, o.pts, o.double)).collect();
     let t_in_end = out[n_in].0;
@@ -1285,6 +1332,8 @@ pub fn retarget_balanced(
             time_scale,
             shift_time_scale: seg_scale[0].max(seg_scale[2]),
             speed_fraction: SPEED_FRACTION,
+            strike_speed_fraction: opts.strike_speed_fraction,
+            arm_weight: opts.arm_weight,
             max_speed_ratio,
             com_margin_m: COM_MARGIN_M,
             support_area_m: sup,
