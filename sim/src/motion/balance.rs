@@ -41,7 +41,9 @@
 //!               pelvis upright and yawed as the human's; smoothness to the previous frame;
 //!               a weak pull to the neutral pose (the null space: arms' roll, neck, toes)
 //! 6 speed     every interval is slowed by the factor its fastest joint exceeds
-//!             SPEED_FRACTION of the servo's no-load speed by (>= 1), that factor spread
+//!             SPEED_FRACTION of the servo's no-load speed by (>= 1; the strike, from the
+//!             lift-off's end to the kick instant, BalanceOptions::strike_speed_fraction
+//!             instead), that factor spread
 //!             over RETIME_WINDOW_S either side (a running maximum) so the playback speed
 //!             changes gradually; time_scale records the swing's overall stretch (the
 //!             solution is per source frame, so only the times change)
@@ -839,7 +841,7 @@ fn default_arm_weight() -> f64 {
 type SpeedRatio<'a> = &'a dyn Fn(usize, &[f64; NV], &[f64; NV], f64) -> f64;
 
 /// Retime `frames` in place so that no joint exceeds its speed bound: every interval is
-/// stretched by its own ratio `ratio(prev, next, dt)` (joint speed over its bound; 1 if
+/// stretched by its own ratio `ratio(i, prev, next, dt)` (`i` the interval's last frame) (joint speed over its bound; 1 if
 /// under), and that stretch is spread over [`RETIME_WINDOW_S`] either side (a running
 /// maximum over the unscaled time) so that the playback speed changes gradually, never
 /// from one frame to the next. A fast moment (the strike, a quick set-down) is slowed
@@ -947,7 +949,7 @@ pub fn retarget_balanced(
     }
     let w = opts.arm_weight;
     if !(w.is_finite() && w >= 0.0) {
-        return Err(fail(format!("arm weight {w}: not finite and >= 0")));
+        return Err(fail(format!("arm weight {w}: not a finite number >= 0")));
     }
     let (lift, kick, land) = (ev.lift_frame, ev.kick_frame, ev.land_frame);
 
