@@ -305,6 +305,26 @@ class SAC:
         return sac
 
 
+def warm_start(d: dict, cfg: SACConfig, fused: bool = True) -> "SAC":
+    """A new :class:`SAC` of ``cfg`` whose actor, critics, targets and ``log alpha`` are those
+    of checkpoint ``d``, with fresh optimisers at ``cfg.lr`` (``marta-train --init-from``: a
+    fine-tune keeps what was learned and changes how fast it learns on). Raises ``ValueError``
+    if the checkpoint's networks are not of ``cfg``'s shapes."""
+    check_format(d)
+    saved = SACConfig(**d["config"])
+    shape = ("actor_size", "obs_size", "action_size", "actor_net", "critic_net")
+    diff = [f"{k} {getattr(saved, k)} (here {getattr(cfg, k)})" for k in shape if getattr(saved, k) != getattr(cfg, k)]
+    if diff:
+        raise ValueError("checkpoint's networks differ: " + ", ".join(diff))
+    sac = SAC(cfg, fused=fused)
+    sac.actor.load_state_dict(d["actor"])
+    sac.critic.load_state_dict(d["critic"])
+    sac.critic_target.load_state_dict(d["critic_target"])
+    with th.no_grad():
+        sac.log_alpha.copy_(d["log_alpha"])
+    return sac
+
+
 def check_format(d: object, path: Path | str = "checkpoint") -> None:
     """Raise ``ValueError`` unless ``d`` is a checkpoint of this module's format."""
     if not isinstance(d, dict) or d.get("format") != CHECKPOINT_FORMAT:

@@ -28,7 +28,7 @@ import numpy as np
 import torch as th
 
 from .contract import DEFAULT_CONFIG, VIDEO_REFERENCE, Contract
-from .fastsac import SAC, Laps, ReplayBuffer, SACConfig, check_format
+from .fastsac import SAC, Laps, ReplayBuffer, SACConfig, check_format, warm_start
 from .reference import ReferencePrior
 from .vec_env import INFO_KEYS, MartaVecEnv
 
@@ -229,11 +229,24 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
             return 2
         sac = SAC.from_state_dict(state)
         th.set_rng_state(state["torch_rng"])
+    elif args.init_from is not None:
+        try:
+            init = th.load(args.init_from, map_location="cpu", weights_only=False)
+            sac = warm_start(init, cfg)
+        except (OSError, ValueError, RuntimeError, KeyError, TypeError) as e:
+            print(f"marta-train: --init-from {args.init_from}: {e}", file=sys.stderr)
+            return 2
+        meta["init_from"] = {"checkpoint": str(args.init_from), "timesteps": int(init.get("timesteps", 0)),
+                             "updates": int(init["updates"]), "alpha": float(sac.log_alpha.detach().exp())}
+        print(f"starting from {args.init_from} ({init['updates']} updates, alpha {float(sac.log_alpha.detach().exp()):.4f}), "
+              f"new optimisers at lr {cfg.lr}")
     else:
         sac = SAC(cfg)
     buf = ReplayBuffer(args.buffer, cfg.obs_size, cfg.action_size, seed=args.seed)
     trainer = Trainer(venv, sac, buf, updates_per_step=args.gradient_steps / args.train_freq,
                       learning_starts=args.learning_starts, seed=args.seed, async_physics=not args.sync_physics)
+    if args.init_from is not None and state is None:
+        trainer.random_until = 0  # the warm policy acts from the first step; updates wait for --learning-starts
     if state is not None:
         trainer.timesteps = int(state["timesteps"])
         trainer.random_until = 0  # the policy acts from the first step of a resumed run
@@ -362,6 +375,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=25_000, help="environment steps")
     p.add_argument("--save-buffer", action="store_true", help="save the replay buffer with checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    p.add_argument("--init-from", type=Path, default=None, metavar="CHECKPOINT",
+                   help="fast trainer: start a new run from this checkpoint's actor, critics and alpha, with new "
+                        "optimisers at --lr and an empty replay buffer (a fine-tune); the networks must match --net")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--reference", type=Path, default=VIDEO_REFERENCE,
                    help="reference motion (default: 6_freekick retargeted from the video, as in the thesis; the "
@@ -387,6 +403,8 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--{name.replace('_', '-')} must be at least 1 (got {getattr(args, name)})")
     if args.learning_starts < args.batch and args.trainer == "fast":
         p.error(f"--learning-starts ({args.learning_starts}) must be at least --batch ({args.batch})")
+    if args.init_from is not None and (args.trainer == "sb3" or args.resume):
+        p.error("--init-from starts a new run of the fast trainer (to continue a run, --resume alone)")
     if args.critic_net is not None and args.trainer == "sb3":
         p.error("--critic-net is for the fast trainer (SB3's net_arch is --net, for both)")
     if args.timeout is None:

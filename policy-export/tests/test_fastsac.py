@@ -10,7 +10,7 @@ import pytest
 import torch as th
 import torch.nn.functional as F
 
-from marta_policy.fastsac import SAC, Actor, ReplayBuffer, SACConfig, TwinCritic, check_format, load_actor
+from marta_policy.fastsac import SAC, Actor, ReplayBuffer, SACConfig, TwinCritic, check_format, load_actor, warm_start
 
 
 def mlp(x: th.Tensor, critic: TwinCritic, k: int) -> th.Tensor:
@@ -138,6 +138,32 @@ def test_checkpoint_resumes_exactly(tmp_path):
         assert th.equal(p, q)
     actor, d = load_actor(path)
     assert d["updates"] == 3 and isinstance(actor, Actor)
+
+
+def test_a_warm_start_keeps_the_networks_and_alpha_and_takes_the_new_rate():
+    sac, buf = small_sac()
+    for _ in range(3):
+        sac.update(buf.sample(32))
+    cfg = SACConfig(**{**sac.state_dict()["config"], "lr": 1e-5})
+    warm = warm_start(sac.state_dict(), cfg)
+    obs = buf.sample(8)[0][:, : cfg.actor_size]
+    assert th.equal(sac.actor.act(obs, True), warm.actor.act(obs, True))
+    for p, q in zip(sac.critic_target.parameters(), warm.critic_target.parameters()):
+        assert th.equal(p, q)
+    assert th.equal(sac.log_alpha, warm.log_alpha) and warm.updates == 0
+    assert all(g["lr"] == 1e-5 for opt in (warm.actor_opt, warm.critic_opt, warm.alpha_opt) for g in opt.param_groups)
+    # one step at the new rate moves the actor less than one at the old rate
+    batch = buf.sample(32)
+    before = [p.detach().clone() for p in warm.actor.parameters()]
+    th.manual_seed(1)
+    warm.update(batch)
+    th.manual_seed(1)
+    sac.update(batch)
+    moved = max((p - b).abs().max().item() for p, b in zip(warm.actor.parameters(), before))
+    assert 0 < moved < 1e-4
+    other = SACConfig(**{**cfg.__dict__, "actor_net": [16]})
+    with pytest.raises(ValueError, match=r"actor_net \[.*\] \(here \[16\]\)"):
+        warm_start(sac.state_dict(), other)
 
 
 def test_a_foreign_file_is_refused(tmp_path):

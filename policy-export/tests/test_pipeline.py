@@ -77,6 +77,33 @@ def test_resume_without_checkpoint_is_refused(tmp_path: Path, capsys: pytest.Cap
     assert rc == 2 and "holds no sac_*_steps.pt" in capsys.readouterr().err
 
 
+def test_init_from_starts_a_new_run_from_a_checkpoint(tiny_run: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]):
+    ck = tiny_run / "checkpoints" / "sac_200_steps.pt"
+    common = ["--learning-starts", "100", "--envs", "2", "--batch", "64", "--no-progress", "--timeout", "2",
+              "--init-from", str(ck)]
+    out = tmp_path / "ft"
+    assert train.main(["--steps", "200", "--lr", "1e-5", "--out", str(out), *common]) == 0
+    meta = json.loads((out / "train.json").read_text())
+    start = th.load(ck, weights_only=False)
+    assert meta["init_from"]["checkpoint"] == str(ck) and meta["init_from"]["updates"] == start["updates"]
+    # A new run: its own step count, the policy acting from the first step, updates after 100.
+    assert meta["timesteps"] >= 200 and meta["updates"] == (meta["timesteps"] - 100) // 2, meta
+    done = th.load(out / "model.pt", weights_only=False)
+    assert done["actor_opt"]["param_groups"][0]["lr"] == pytest.approx(1e-5)
+    # 50 small steps from the checkpoint's actor, not from a new one.
+    moved = max((done["actor"][k] - v).abs().max().item() for k, v in start["actor"].items())
+    assert 0 < moved < 0.01
+    capsys.readouterr()
+    assert train.main(["--steps", "200", "--net", "64", "64", "--out", str(tmp_path / "bad"), *common]) == 2
+    err = capsys.readouterr().err
+    assert str(ck) in err and "actor_net [512, 512] (here [64, 64])" in err
+    with pytest.raises(SystemExit):
+        train.main(["--steps", "200", "--out", str(out), "--resume", *common])
+    assert train.main(["--steps", "200", "--out", str(tmp_path / "none"), *common[:-1], str(tmp_path / "no.pt")]) == 2
+    assert "no.pt" in capsys.readouterr().err
+
+
 def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     out = tmp_path / "kick.onnx"
     assert export.main(["--model", str(tiny_run / "model.pt"), "--out", str(out), "--json"]) == 0
