@@ -57,6 +57,8 @@ class SACConfig:
     batch: int = 256
     init_alpha: float = 1.0
     """initial entropy coefficient (SB3's ``ent_coef="auto"`` starts at 1)"""
+    target_entropy: float | None = None
+    """the entropy alpha steers the policy to, nats (``None``: SB3's ``-action_size``)"""
 
 
 class Actor(nn.Module):
@@ -212,7 +214,7 @@ class SAC:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_alpha = th.tensor([math.log(cfg.init_alpha)], requires_grad=True)
-        self.target_entropy = -float(cfg.action_size)
+        self.target_entropy = -float(cfg.action_size) if cfg.target_entropy is None else float(cfg.target_entropy)
         opt = dict(lr=cfg.lr, fused=True) if fused else dict(lr=cfg.lr, foreach=True)
         self.actor_opt = th.optim.Adam(self.actor.parameters(), **opt)
         self.critic_opt = th.optim.Adam(self.critic.parameters(), **opt)
@@ -305,11 +307,12 @@ class SAC:
         return sac
 
 
-def warm_start(d: dict, cfg: SACConfig, fused: bool = True) -> "SAC":
+def warm_start(d: dict, cfg: SACConfig, fused: bool = True, alpha: float | None = None) -> "SAC":
     """A new :class:`SAC` of ``cfg`` whose actor, critics, targets and ``log alpha`` are those
     of checkpoint ``d``, with fresh optimisers at ``cfg.lr`` (``marta-train --init-from``: a
-    fine-tune keeps what was learned and changes how fast it learns on). Raises ``ValueError``
-    if the checkpoint's networks are not of ``cfg``'s shapes."""
+    fine-tune keeps what was learned and changes how fast it learns on); ``alpha``, if given,
+    replaces the checkpoint's entropy coefficient. Raises ``ValueError`` if the checkpoint's
+    networks are not of ``cfg``'s shapes."""
     check_format(d)
     saved = SACConfig(**d["config"])
     shape = ("actor_size", "obs_size", "action_size", "actor_net", "critic_net")
@@ -321,7 +324,7 @@ def warm_start(d: dict, cfg: SACConfig, fused: bool = True) -> "SAC":
     sac.critic.load_state_dict(d["critic"])
     sac.critic_target.load_state_dict(d["critic_target"])
     with th.no_grad():
-        sac.log_alpha.copy_(d["log_alpha"])
+        sac.log_alpha.copy_(d["log_alpha"] if alpha is None else th.tensor([math.log(alpha)]))
     return sac
 
 

@@ -208,6 +208,8 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
         gamma=args.gamma,
         tau=args.tau,
         batch=args.batch,
+        init_alpha=1.0 if args.init_alpha is None else args.init_alpha,
+        target_entropy=args.target_entropy,
     )
     meta["trainer"] = "marta_policy.fastsac (marta-train, float32 SAC in torch)"
     meta["hyper"]["critic_net"] = cfg.critic_net
@@ -232,7 +234,7 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
     elif args.init_from is not None:
         try:
             init = th.load(args.init_from, map_location="cpu", weights_only=False)
-            sac = warm_start(init, cfg)
+            sac = warm_start(init, cfg, alpha=args.init_alpha)
         except (OSError, ValueError, RuntimeError, KeyError, TypeError) as e:
             print(f"marta-train: --init-from {args.init_from}: {e}", file=sys.stderr)
             return 2
@@ -378,6 +380,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--init-from", type=Path, default=None, metavar="CHECKPOINT",
                    help="fast trainer: start a new run from this checkpoint's actor, critics and alpha, with new "
                         "optimisers at --lr and an empty replay buffer (a fine-tune); the networks must match --net")
+    p.add_argument("--init-alpha", type=float, default=None, metavar="A",
+                   help="fast trainer: the entropy coefficient to start from (default 1, as SB3's ent_coef=auto; "
+                        "with --init-from, the checkpoint's)")
+    p.add_argument("--target-entropy", type=float, default=None, metavar="H",
+                   help="fast trainer: the policy entropy alpha steers to, nats (default -actions, as SB3); lower: "
+                        "less exploration noise around the actions")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--reference", type=Path, default=VIDEO_REFERENCE,
                    help="reference motion (default: 6_freekick retargeted from the video, as in the thesis; the "
@@ -405,6 +413,12 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--learning-starts ({args.learning_starts}) must be at least --batch ({args.batch})")
     if args.init_from is not None and (args.trainer == "sb3" or args.resume):
         p.error("--init-from starts a new run of the fast trainer (to continue a run, --resume alone)")
+    if args.trainer == "sb3" and (args.init_alpha is not None or args.target_entropy is not None):
+        p.error("--init-alpha and --target-entropy are for the fast trainer")
+    if args.init_alpha is not None and not (args.init_alpha > 0 and math.isfinite(args.init_alpha)):
+        p.error(f"--init-alpha must be a positive number (got {args.init_alpha})")
+    if args.target_entropy is not None and not math.isfinite(args.target_entropy):
+        p.error(f"--target-entropy must be a finite number of nats (got {args.target_entropy})")
     if args.critic_net is not None and args.trainer == "sb3":
         p.error("--critic-net is for the fast trainer (SB3's net_arch is --net, for both)")
     if args.timeout is None:
@@ -452,7 +466,8 @@ def main(argv: list[str] | None = None) -> int:
         "reference": str(args.reference),
         "prior": prior.to_dict() if prior else None,
         "hyper": {k: getattr(args, k) for k in ("lr", "gamma", "tau", "batch", "net", "buffer", "learning_starts",
-                                                 "train_freq", "gradient_steps", "timeout")},
+                                                 "train_freq", "gradient_steps", "timeout", "init_alpha",
+                                                 "target_entropy")},
         "contract": contract.metadata,
     }
     if prior:

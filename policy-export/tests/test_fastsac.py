@@ -161,9 +161,22 @@ def test_a_warm_start_keeps_the_networks_and_alpha_and_takes_the_new_rate():
     sac.update(batch)
     moved = max((p - b).abs().max().item() for p, b in zip(warm.actor.parameters(), before))
     assert 0 < moved < 1e-4
+    assert warm_start(sac.state_dict(), cfg, alpha=0.01).log_alpha.item() == pytest.approx(math.log(0.01))
     other = SACConfig(**{**cfg.__dict__, "actor_net": [16]})
     with pytest.raises(ValueError, match=r"actor_net \[.*\] \(here \[16\]\)"):
         warm_start(sac.state_dict(), other)
+
+
+def test_the_target_entropy_steers_alpha():
+    sac, buf = small_sac()
+    assert sac.target_entropy == -3.0, "SB3's default: minus the action size"
+    low = SAC(SACConfig(**{**sac.cfg.__dict__, "target_entropy": -30.0}))
+    assert low.target_entropy == -30.0
+    # The policy's entropy is far above -30 nats: alpha falls; at a target above it, it rises.
+    high = SAC(SACConfig(**{**sac.cfg.__dict__, "target_entropy": 30.0}))
+    for s in (low, high):
+        s.update(buf.sample(32))
+    assert low.log_alpha.item() < 0 < high.log_alpha.item()
 
 
 def test_a_foreign_file_is_refused(tmp_path):

@@ -83,10 +83,11 @@ def test_init_from_starts_a_new_run_from_a_checkpoint(tiny_run: Path, tmp_path: 
     common = ["--learning-starts", "100", "--envs", "2", "--batch", "64", "--no-progress", "--timeout", "2",
               "--init-from", str(ck)]
     out = tmp_path / "ft"
-    assert train.main(["--steps", "200", "--lr", "1e-5", "--out", str(out), *common]) == 0
+    assert train.main(["--steps", "200", "--lr", "1e-5", "--init-alpha", "0.01", "--out", str(out), *common]) == 0
     meta = json.loads((out / "train.json").read_text())
     start = th.load(ck, weights_only=False)
     assert meta["init_from"]["checkpoint"] == str(ck) and meta["init_from"]["updates"] == start["updates"]
+    assert meta["init_from"]["alpha"] == pytest.approx(0.01) and meta["hyper"]["init_alpha"] == 0.01
     # A new run: its own step count, the policy acting from the first step, updates after 100.
     assert meta["timesteps"] >= 200 and meta["updates"] == (meta["timesteps"] - 100) // 2, meta
     done = th.load(out / "model.pt", weights_only=False)
@@ -102,6 +103,12 @@ def test_init_from_starts_a_new_run_from_a_checkpoint(tiny_run: Path, tmp_path: 
         train.main(["--steps", "200", "--out", str(out), "--resume", *common])
     assert train.main(["--steps", "200", "--out", str(tmp_path / "none"), *common[:-1], str(tmp_path / "no.pt")]) == 2
     assert "no.pt" in capsys.readouterr().err
+    for bad in (["--init-alpha", "0"], ["--init-alpha", "nan"], ["--target-entropy", "inf"],
+                ["--trainer", "sb3", "--target-entropy", "-30"]):
+        with pytest.raises(SystemExit):
+            train.main(["--steps", "200", "--out", str(tmp_path / "bad2"), *bad])
+        err = capsys.readouterr().err
+        assert f"(got {float(bad[-1])})" in err or "are for the fast trainer" in err, err
 
 
 def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
