@@ -307,6 +307,17 @@ class SAC:
         return sac
 
 
+def set_exploration_std(actor: Actor, std: float) -> None:
+    """Make ``actor``'s exploration std (before the tanh) ``std`` for every observation: its
+    log-std head's weights zero, its bias ``log std``; the mean path is untouched. Training
+    learns the head again from there. A residual kick is marginal on one leg: the squashed
+    Gaussian of a young SAC (std near 1 before the tanh) topples it on every episode, so
+    its critic sees no kick that stays up (``policies/experiments/video13*``)."""
+    with th.no_grad():
+        actor.log_std.weight.zero_()
+        actor.log_std.bias.fill_(math.log(std))
+
+
 def warm_start(d: dict, cfg: SACConfig, fused: bool = True, alpha: float | None = None) -> "SAC":
     """A new :class:`SAC` of ``cfg`` whose actor, critics, targets and ``log alpha`` are those
     of checkpoint ``d``, with fresh optimisers at ``cfg.lr`` (``marta-train --init-from``: a

@@ -28,7 +28,7 @@ import numpy as np
 import torch as th
 
 from .contract import DEFAULT_CONFIG, VIDEO_REFERENCE, Contract
-from .fastsac import SAC, Laps, ReplayBuffer, SACConfig, check_format, warm_start
+from .fastsac import SAC, Laps, ReplayBuffer, SACConfig, check_format, set_exploration_std, warm_start
 from .reference import ReferencePrior
 from .vec_env import INFO_KEYS, MartaVecEnv
 
@@ -244,6 +244,8 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
               f"new optimisers at lr {cfg.lr}")
     else:
         sac = SAC(cfg)
+    if args.init_std is not None and state is None:
+        set_exploration_std(sac.actor, args.init_std)
     buf = ReplayBuffer(args.buffer, cfg.obs_size, cfg.action_size, seed=args.seed)
     trainer = Trainer(venv, sac, buf, updates_per_step=args.gradient_steps / args.train_freq,
                       learning_starts=args.learning_starts, seed=args.seed, async_physics=not args.sync_physics)
@@ -386,6 +388,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--target-entropy", type=float, default=None, metavar="H",
                    help="fast trainer: the policy entropy alpha steers to, nats (default -actions, as SB3); lower: "
                         "less exploration noise around the actions")
+    p.add_argument("--init-std", type=float, default=None, metavar="S",
+                   help="fast trainer, a new run: the actor's exploration std (before the tanh) to start from, for "
+                        "every observation (default: the network's, about 1; with --init-from, the checkpoint's)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--reference", type=Path, default=VIDEO_REFERENCE,
                    help="reference motion (default: 6_freekick retargeted from the video, as in the thesis; the "
@@ -415,6 +420,12 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--init-from starts a new run of the fast trainer (to continue a run, --resume alone)")
     if args.trainer == "sb3" and (args.init_alpha is not None or args.target_entropy is not None):
         p.error("--init-alpha and --target-entropy are for the fast trainer")
+    if args.trainer == "sb3" and args.init_std is not None:
+        p.error("--init-std is for the fast trainer")
+    if args.init_std is not None and not (args.init_std > 0 and math.isfinite(args.init_std)):
+        p.error(f"--init-std must be a positive number (got {args.init_std})")
+    if args.resume and args.init_std is not None:
+        p.error("--init-std starts a new run (a resumed run keeps its actor)")
     if args.init_alpha is not None and not (args.init_alpha > 0 and math.isfinite(args.init_alpha)):
         p.error(f"--init-alpha must be a positive number (got {args.init_alpha})")
     if args.target_entropy is not None and not math.isfinite(args.target_entropy):
@@ -467,7 +478,7 @@ def main(argv: list[str] | None = None) -> int:
         "prior": prior.to_dict() if prior else None,
         "hyper": {k: getattr(args, k) for k in ("lr", "gamma", "tau", "batch", "net", "buffer", "learning_starts",
                                                  "train_freq", "gradient_steps", "timeout", "init_alpha",
-                                                 "target_entropy")},
+                                                 "target_entropy", "init_std")},
         "contract": contract.metadata,
     }
     if prior:

@@ -10,7 +10,7 @@ import pytest
 import torch as th
 import torch.nn.functional as F
 
-from marta_policy.fastsac import SAC, Actor, ReplayBuffer, SACConfig, TwinCritic, check_format, load_actor, warm_start
+from marta_policy.fastsac import SAC, Actor, ReplayBuffer, SACConfig, TwinCritic, check_format, load_actor, set_exploration_std, warm_start
 
 
 def mlp(x: th.Tensor, critic: TwinCritic, k: int) -> th.Tensor:
@@ -177,6 +177,19 @@ def test_the_target_entropy_steers_alpha():
     for s in (low, high):
         s.update(buf.sample(32))
     assert low.log_alpha.item() < 0 < high.log_alpha.item()
+
+
+def test_the_exploration_std_is_set_and_the_mean_kept():
+    sac, buf = small_sac()
+    obs = buf.sample(16)[0][:, : sac.cfg.actor_size]
+    mean = sac.actor.act(obs, True)
+    set_exploration_std(sac.actor, 0.1)
+    assert th.equal(mean, sac.actor.act(obs, True))
+    z = sac.actor.trunk(obs)
+    assert th.allclose(sac.actor.log_std(z).exp(), th.full((16, sac.cfg.action_size), 0.1))
+    th.manual_seed(0)
+    spread = (sac.actor.act(obs) - mean).abs().max().item()
+    assert 0 < spread < 0.6, "tanh(mu + 0.1 eps) stays within a few tenths of tanh(mu)"
 
 
 def test_a_foreign_file_is_refused(tmp_path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 from pathlib import Path
 
@@ -83,18 +84,21 @@ def test_init_from_starts_a_new_run_from_a_checkpoint(tiny_run: Path, tmp_path: 
     common = ["--learning-starts", "100", "--envs", "2", "--batch", "64", "--no-progress", "--timeout", "2",
               "--init-from", str(ck)]
     out = tmp_path / "ft"
-    assert train.main(["--steps", "200", "--lr", "1e-5", "--init-alpha", "0.01", "--out", str(out), *common]) == 0
+    assert train.main(["--steps", "200", "--lr", "1e-5", "--init-alpha", "0.01", "--init-std", "0.1", "--out", str(out),
+                       *common]) == 0
     meta = json.loads((out / "train.json").read_text())
     start = th.load(ck, weights_only=False)
     assert meta["init_from"]["checkpoint"] == str(ck) and meta["init_from"]["updates"] == start["updates"]
     assert meta["init_from"]["alpha"] == pytest.approx(0.01) and meta["hyper"]["init_alpha"] == 0.01
+    assert meta["hyper"]["init_std"] == 0.1
     # A new run: its own step count, the policy acting from the first step, updates after 100.
     assert meta["timesteps"] >= 200 and meta["updates"] == (meta["timesteps"] - 100) // 2, meta
     done = th.load(out / "model.pt", weights_only=False)
     assert done["actor_opt"]["param_groups"][0]["lr"] == pytest.approx(1e-5)
-    # 50 small steps from the checkpoint's actor, not from a new one.
-    moved = max((done["actor"][k] - v).abs().max().item() for k, v in start["actor"].items())
+    # 50 small steps from the checkpoint's actor, not from a new one; its std head from log 0.1.
+    moved = max((done["actor"][k] - v).abs().max().item() for k, v in start["actor"].items() if "log_std" not in k)
     assert 0 < moved < 0.01
+    assert done["actor"]["log_std.bias"].sub(math.log(0.1)).abs().max().item() < 0.01
     capsys.readouterr()
     assert train.main(["--steps", "200", "--net", "64", "64", "--out", str(tmp_path / "bad"), *common]) == 2
     err = capsys.readouterr().err
@@ -103,7 +107,7 @@ def test_init_from_starts_a_new_run_from_a_checkpoint(tiny_run: Path, tmp_path: 
         train.main(["--steps", "200", "--out", str(out), "--resume", *common])
     assert train.main(["--steps", "200", "--out", str(tmp_path / "none"), *common[:-1], str(tmp_path / "no.pt")]) == 2
     assert "no.pt" in capsys.readouterr().err
-    for bad in (["--init-alpha", "0"], ["--init-alpha", "nan"], ["--target-entropy", "inf"],
+    for bad in (["--init-alpha", "0"], ["--init-alpha", "nan"], ["--target-entropy", "inf"], ["--init-std", "-1"],
                 ["--trainer", "sb3", "--target-entropy", "-30"]):
         with pytest.raises(SystemExit):
             train.main(["--steps", "200", "--out", str(tmp_path / "bad2"), *bad])
