@@ -59,6 +59,9 @@ class SACConfig:
     """initial entropy coefficient (SB3's ``ent_coef="auto"`` starts at 1)"""
     target_entropy: float | None = None
     """the entropy alpha steers the policy to, nats (``None``: SB3's ``-action_size``)"""
+    actor_delay: int = 0
+    """updates of the critics alone before the actor and alpha learn too (a fine-tune's
+    critics first fit the new policy's data, then the actor follows them)"""
 
 
 class Actor(nn.Module):
@@ -236,11 +239,13 @@ class SAC:
         lap("actor_forward")
         # ALGO LOGIC: the entropy coefficient, stepped first; the losses below use its value
         # from before this step (SB3: ``ent_coef = exp(log_ent_coef.detach())``).
+        train_actor = self.updates >= cfg.actor_delay
         alpha = self.log_alpha.detach().exp()
         alpha_loss = -(self.log_alpha * (logp_pi.detach() + self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_opt.step()
+        if train_actor:
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
         lap("alpha")
         with th.no_grad():
             next_a, next_logp = self.actor.sample(next_obs[:, : cfg.actor_size])
@@ -265,11 +270,12 @@ class SAC:
             p.requires_grad_(True)
         actor_loss = (alpha * logp_pi - q_pi).mean()
         lap("actor_loss_forward")
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        lap("actor_backward")
-        self.actor_opt.step()
-        lap("actor_optim")
+        if train_actor:
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            lap("actor_backward")
+            self.actor_opt.step()
+            lap("actor_optim")
         th._foreach_lerp_(self.target_params, self.critic_params, cfg.tau)
         lap("target_update")
         self.updates += 1

@@ -210,6 +210,7 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
         batch=args.batch,
         init_alpha=1.0 if args.init_alpha is None else args.init_alpha,
         target_entropy=args.target_entropy,
+        actor_delay=args.actor_delay,
     )
     meta["trainer"] = "marta_policy.fastsac (marta-train, float32 SAC in torch)"
     meta["hyper"]["critic_net"] = cfg.critic_net
@@ -391,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--init-std", type=float, default=None, metavar="S",
                    help="fast trainer, a new run: the actor's exploration std (before the tanh) to start from, for "
                         "every observation (default: the network's, about 1; with --init-from, the checkpoint's)")
+    p.add_argument("--actor-delay", type=int, default=0, metavar="UPDATES",
+                   help="fast trainer: updates of the critics alone before the actor and alpha learn too (for a "
+                        "fine-tune: the critics first fit what the warm policy does)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--reference", type=Path, default=VIDEO_REFERENCE,
                    help="reference motion (default: 6_freekick retargeted from the video, as in the thesis; the "
@@ -420,6 +424,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--init-from starts a new run of the fast trainer (to continue a run, --resume alone)")
     if args.trainer == "sb3" and (args.init_alpha is not None or args.target_entropy is not None):
         p.error("--init-alpha and --target-entropy are for the fast trainer")
+    if args.actor_delay < 0:
+        p.error(f"--actor-delay must be at least 0 (got {args.actor_delay})")
+    if args.trainer == "sb3" and args.actor_delay:
+        p.error("--actor-delay is for the fast trainer")
     if args.trainer == "sb3" and args.init_std is not None:
         p.error("--init-std is for the fast trainer")
     if args.init_std is not None and not (args.init_std > 0 and math.isfinite(args.init_std)):
@@ -478,7 +486,7 @@ def main(argv: list[str] | None = None) -> int:
         "prior": prior.to_dict() if prior else None,
         "hyper": {k: getattr(args, k) for k in ("lr", "gamma", "tau", "batch", "net", "buffer", "learning_starts",
                                                  "train_freq", "gradient_steps", "timeout", "init_alpha",
-                                                 "target_entropy", "init_std")},
+                                                 "target_entropy", "init_std", "actor_delay")},
         "contract": contract.metadata,
     }
     if prior:

@@ -192,6 +192,21 @@ def test_the_exploration_std_is_set_and_the_mean_kept():
     assert 0 < spread < 0.6, "tanh(mu + 0.1 eps) stays within a few tenths of tanh(mu)"
 
 
+def test_the_actor_waits_for_the_critics_for_its_delay():
+    sac, buf = small_sac()
+    sac = SAC(SACConfig(**{**sac.cfg.__dict__, "actor_delay": 2}))
+    actor0 = [p.detach().clone() for p in sac.actor.parameters()]
+    critic0 = [p.detach().clone() for p in sac.critic.parameters()]
+    alpha0 = sac.log_alpha.item()
+    for _ in range(2):
+        sac.update(buf.sample(32))
+    assert all(th.equal(p, q) for p, q in zip(sac.actor.parameters(), actor0))
+    assert sac.log_alpha.item() == alpha0
+    assert not all(th.equal(p, q) for p, q in zip(sac.critic.parameters(), critic0))
+    sac.update(buf.sample(32))
+    assert not all(th.equal(p, q) for p, q in zip(sac.actor.parameters(), actor0)) and sac.log_alpha.item() != alpha0
+
+
 def test_a_foreign_file_is_refused(tmp_path):
     path = tmp_path / "x.pt"
     th.save({"weights": th.zeros(3)}, path)
