@@ -59,6 +59,12 @@ class SACConfig:
     """initial entropy coefficient (SB3's ``ent_coef="auto"`` starts at 1)"""
     target_entropy: float | None = None
     """the entropy alpha steers the policy to, nats (``None``: SB3's ``-action_size``)"""
+    actor_lr: float | None = None
+    """the actor's learning rate (``None``: ``lr``)"""
+    fixed_std: bool = False
+    """the actor's log-std head is not trained: its exploration std stays where it was set
+    (``set_exploration_std``). Adam steps every weight by about the rate whatever the
+    gradient's size, so even a small alpha's entropy bonus widens a learned std fast"""
     actor_delay: int = 0
     """updates of the critics alone before the actor and alpha learn too (a fine-tune's
     critics first fit the new policy's data, then the actor follows them)"""
@@ -219,7 +225,10 @@ class SAC:
         self.log_alpha = th.tensor([math.log(cfg.init_alpha)], requires_grad=True)
         self.target_entropy = -float(cfg.action_size) if cfg.target_entropy is None else float(cfg.target_entropy)
         opt = dict(lr=cfg.lr, fused=True) if fused else dict(lr=cfg.lr, foreach=True)
-        self.actor_opt = th.optim.Adam(self.actor.parameters(), **opt)
+        if cfg.fixed_std:
+            self.actor.log_std.requires_grad_(False)
+        actor_params = [p for p in self.actor.parameters() if p.requires_grad]
+        self.actor_opt = th.optim.Adam(actor_params, **{**opt, "lr": cfg.lr if cfg.actor_lr is None else cfg.actor_lr})
         self.critic_opt = th.optim.Adam(self.critic.parameters(), **opt)
         self.alpha_opt = th.optim.Adam([self.log_alpha], **opt)
         self.critic_params = list(self.critic.parameters())

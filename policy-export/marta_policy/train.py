@@ -211,6 +211,8 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
         init_alpha=1.0 if args.init_alpha is None else args.init_alpha,
         target_entropy=args.target_entropy,
         actor_delay=args.actor_delay,
+        actor_lr=args.actor_lr,
+        fixed_std=args.fixed_std,
     )
     meta["trainer"] = "marta_policy.fastsac (marta-train, float32 SAC in torch)"
     meta["hyper"]["critic_net"] = cfg.critic_net
@@ -395,6 +397,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--actor-delay", type=int, default=0, metavar="UPDATES",
                    help="fast trainer: updates of the critics alone before the actor and alpha learn too (for a "
                         "fine-tune: the critics first fit what the warm policy does)")
+    p.add_argument("--actor-lr", type=float, default=None, help="fast trainer: the actor's learning rate (default --lr)")
+    p.add_argument("--fixed-std", action="store_true",
+                   help="fast trainer: do not train the actor's exploration std (it stays at --init-std's, or the "
+                        "checkpoint's)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--reference", type=Path, default=VIDEO_REFERENCE,
                    help="reference motion (default: 6_freekick retargeted from the video, as in the thesis; the "
@@ -424,6 +430,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--init-from starts a new run of the fast trainer (to continue a run, --resume alone)")
     if args.trainer == "sb3" and (args.init_alpha is not None or args.target_entropy is not None):
         p.error("--init-alpha and --target-entropy are for the fast trainer")
+    if args.actor_lr is not None and not (args.actor_lr > 0 and math.isfinite(args.actor_lr)):
+        p.error(f"--actor-lr must be a positive number (got {args.actor_lr})")
+    if args.trainer == "sb3" and (args.actor_lr is not None or args.fixed_std):
+        p.error("--actor-lr and --fixed-std are for the fast trainer")
     if args.actor_delay < 0:
         p.error(f"--actor-delay must be at least 0 (got {args.actor_delay})")
     if args.trainer == "sb3" and args.actor_delay:
@@ -486,7 +496,8 @@ def main(argv: list[str] | None = None) -> int:
         "prior": prior.to_dict() if prior else None,
         "hyper": {k: getattr(args, k) for k in ("lr", "gamma", "tau", "batch", "net", "buffer", "learning_starts",
                                                  "train_freq", "gradient_steps", "timeout", "init_alpha",
-                                                 "target_entropy", "init_std", "actor_delay")},
+                                                 "target_entropy", "init_std", "actor_delay", "actor_lr",
+                                                 "fixed_std")},
         "contract": contract.metadata,
     }
     if prior:

@@ -207,6 +207,20 @@ def test_the_actor_waits_for_the_critics_for_its_delay():
     assert not all(th.equal(p, q) for p, q in zip(sac.actor.parameters(), actor0)) and sac.log_alpha.item() != alpha0
 
 
+def test_a_fixed_std_stays_and_the_actor_takes_its_own_rate():
+    sac, buf = small_sac()
+    sac = SAC(SACConfig(**{**sac.cfg.__dict__, "fixed_std": True, "actor_lr": 1e-6}))
+    set_exploration_std(sac.actor, 0.1)
+    head = [p.detach().clone() for p in sac.actor.log_std.parameters()]
+    mu = sac.actor.mu.weight.detach().clone()
+    for _ in range(3):
+        sac.update(buf.sample(32))
+    assert all(th.equal(p, q) for p, q in zip(sac.actor.log_std.parameters(), head))
+    moved = (sac.actor.mu.weight - mu).abs().max().item()
+    assert 0 < moved <= 3.01e-6, "three Adam steps of at most the actor's rate"
+    assert sac.critic_opt.param_groups[0]["lr"] == sac.cfg.lr and sac.actor_opt.param_groups[0]["lr"] == 1e-6
+
+
 def test_a_foreign_file_is_refused(tmp_path):
     path = tmp_path / "x.pt"
     th.save({"weights": th.zeros(3)}, path)

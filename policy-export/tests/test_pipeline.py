@@ -107,12 +107,15 @@ def test_init_from_starts_a_new_run_from_a_checkpoint(tiny_run: Path, tmp_path: 
         train.main(["--steps", "200", "--out", str(out), "--resume", *common])
     assert train.main(["--steps", "200", "--out", str(tmp_path / "none"), *common[:-1], str(tmp_path / "no.pt")]) == 2
     assert "no.pt" in capsys.readouterr().err
-    for bad in (["--init-alpha", "0"], ["--init-alpha", "nan"], ["--target-entropy", "inf"], ["--init-std", "-1"], ["--actor-delay", "-1"],
+    for bad in (["--init-alpha", "0"], ["--init-alpha", "nan"], ["--target-entropy", "inf"], ["--init-std", "-1"], ["--actor-delay", "-1"], ["--actor-lr", "0"], ["--trainer", "sb3", "--fixed-std"],
                 ["--trainer", "sb3", "--target-entropy", "-30"]):
         with pytest.raises(SystemExit):
             train.main(["--steps", "200", "--out", str(tmp_path / "bad2"), *bad])
         err = capsys.readouterr().err
-        assert any(f"(got {v})" in err for v in (bad[-1], float(bad[-1]))) or "for the fast trainer" in err, err
+        if "sb3" in bad:
+            assert "for the fast trainer" in err, err
+        else:
+            assert any(f"(got {v})" in err for v in (bad[-1], float(bad[-1]))), err
 
 
 def test_export_parity_and_runtime(tiny_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
