@@ -327,7 +327,7 @@ def set_exploration_std(actor: Actor, std: float) -> None:
     log-std head's weights zero, its bias ``log std``; the mean path is untouched. Training
     learns the head again from there. A residual kick is marginal on one leg: the squashed
     Gaussian of a young SAC (std near 1 before the tanh) topples it on every episode, so
-    its critic sees no kick that stays up (``policies/experiments/video13*``)."""
+    its critic sees no kick that stays up (``policies/experiments/video16-ft-fixed-std``)."""
     with th.no_grad():
         actor.log_std.weight.zero_()
         actor.log_std.bias.fill_(math.log(std))
