@@ -426,28 +426,23 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--{name.replace('_', '-')} must be at least 1 (got {getattr(args, name)})")
     if args.learning_starts < args.batch and args.trainer == "fast":
         p.error(f"--learning-starts ({args.learning_starts}) must be at least --batch ({args.batch})")
-    if args.init_from is not None and (args.trainer == "sb3" or args.resume):
-        p.error("--init-from starts a new run of the fast trainer (to continue a run, --resume alone)")
-    if args.trainer == "sb3" and (args.init_alpha is not None or args.target_entropy is not None):
-        p.error("--init-alpha and --target-entropy are for the fast trainer")
-    if args.actor_lr is not None and not (args.actor_lr > 0 and math.isfinite(args.actor_lr)):
-        p.error(f"--actor-lr must be a positive number (got {args.actor_lr})")
-    if args.trainer == "sb3" and (args.actor_lr is not None or args.fixed_std):
-        p.error("--actor-lr and --fixed-std are for the fast trainer")
-    if args.actor_delay < 0:
-        p.error(f"--actor-delay must be at least 0 (got {args.actor_delay})")
-    if args.trainer == "sb3" and args.actor_delay:
-        p.error("--actor-delay is for the fast trainer")
-    if args.trainer == "sb3" and args.init_std is not None:
-        p.error("--init-std is for the fast trainer")
-    if args.init_std is not None and not (args.init_std > 0 and math.isfinite(args.init_std)):
-        p.error(f"--init-std must be a positive number (got {args.init_std})")
-    if args.resume and args.init_std is not None:
-        p.error("--init-std starts a new run (a resumed run keeps its actor)")
-    if args.init_alpha is not None and not (args.init_alpha > 0 and math.isfinite(args.init_alpha)):
-        p.error(f"--init-alpha must be a positive number (got {args.init_alpha})")
+    # The fine-tune's options (policy-export/README.md): the fast trainer's only.
+    fast_only = {"--init-from": args.init_from is not None, "--init-alpha": args.init_alpha is not None,
+                 "--target-entropy": args.target_entropy is not None, "--init-std": args.init_std is not None,
+                 "--actor-delay": args.actor_delay != 0, "--actor-lr": args.actor_lr is not None,
+                 "--fixed-std": args.fixed_std}
+    if args.trainer == "sb3" and any(fast_only.values()):
+        p.error(", ".join(k for k, given in fast_only.items() if given) + ": for the fast trainer only")
+    if args.resume and (args.init_from is not None or args.init_std is not None):
+        p.error("--init-from and --init-std start a new run (to continue a run, --resume alone)")
+    for name in ("init_alpha", "init_std", "actor_lr"):
+        v = getattr(args, name)
+        if v is not None and not (v > 0 and math.isfinite(v)):
+            p.error(f"--{name.replace('_', '-')} must be a positive number (got {v})")
     if args.target_entropy is not None and not math.isfinite(args.target_entropy):
         p.error(f"--target-entropy must be a finite number of nats (got {args.target_entropy})")
+    if args.actor_delay < 0:
+        p.error(f"--actor-delay must be at least 0 (got {args.actor_delay})")
     if args.critic_net is not None and args.trainer == "sb3":
         p.error("--critic-net is for the fast trainer (SB3's net_arch is --net, for both)")
     if args.timeout is None:
