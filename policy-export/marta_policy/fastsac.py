@@ -306,15 +306,20 @@ class SAC:
             "updates": self.updates,
         }
 
+    def _load_networks(self, d: dict, alpha: float | None = None) -> None:
+        """The actor, critics, targets and ``log alpha`` of checkpoint ``d`` (``alpha``, if
+        given, in place of the checkpoint's entropy coefficient); not the optimisers."""
+        self.actor.load_state_dict(d["actor"])
+        self.critic.load_state_dict(d["critic"])
+        self.critic_target.load_state_dict(d["critic_target"])
+        with th.no_grad():
+            self.log_alpha.copy_(d["log_alpha"] if alpha is None else th.tensor([math.log(alpha)]))
+
     @staticmethod
     def from_state_dict(d: dict, fused: bool = True) -> "SAC":
         check_format(d)
         sac = SAC(SACConfig(**d["config"]), fused=fused)
-        sac.actor.load_state_dict(d["actor"])
-        sac.critic.load_state_dict(d["critic"])
-        sac.critic_target.load_state_dict(d["critic_target"])
-        with th.no_grad():
-            sac.log_alpha.copy_(d["log_alpha"])
+        sac._load_networks(d)
         sac.actor_opt.load_state_dict(d["actor_opt"])
         sac.critic_opt.load_state_dict(d["critic_opt"])
         sac.alpha_opt.load_state_dict(d["alpha_opt"])
@@ -346,11 +351,7 @@ def warm_start(d: dict, cfg: SACConfig, fused: bool = True, alpha: float | None 
     if diff:
         raise ValueError("checkpoint's networks differ: " + ", ".join(diff))
     sac = SAC(cfg, fused=fused)
-    sac.actor.load_state_dict(d["actor"])
-    sac.critic.load_state_dict(d["critic"])
-    sac.critic_target.load_state_dict(d["critic_target"])
-    with th.no_grad():
-        sac.log_alpha.copy_(d["log_alpha"] if alpha is None else th.tensor([math.log(alpha)]))
+    sac._load_networks(d, alpha)
     return sac
 
 

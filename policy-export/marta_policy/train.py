@@ -208,7 +208,7 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
         gamma=args.gamma,
         tau=args.tau,
         batch=args.batch,
-        init_alpha=1.0 if args.init_alpha is None else args.init_alpha,
+        init_alpha=SACConfig.init_alpha if args.init_alpha is None else args.init_alpha,
         target_entropy=args.target_entropy,
         actor_delay=args.actor_delay,
         actor_lr=args.actor_lr,
@@ -241,22 +241,24 @@ def train_fast(args: argparse.Namespace, venv: MartaVecEnv, meta: dict, out: Pat
         except (OSError, ValueError, RuntimeError, KeyError, TypeError) as e:
             print(f"marta-train: --init-from {args.init_from}: {e}", file=sys.stderr)
             return 2
+        alpha = float(sac.log_alpha.detach().exp())
         meta["init_from"] = {"checkpoint": str(args.init_from), "timesteps": int(init.get("timesteps", 0)),
-                             "updates": int(init["updates"]), "alpha": float(sac.log_alpha.detach().exp())}
-        print(f"starting from {args.init_from} ({init['updates']} updates, alpha {float(sac.log_alpha.detach().exp()):.4f}), "
+                             "updates": int(init["updates"]), "alpha": alpha}
+        print(f"starting from {args.init_from} ({init['updates']} updates, alpha {alpha:.4f}), "
               f"new optimisers at lr {cfg.lr}")
     else:
         sac = SAC(cfg)
-    if args.init_std is not None and state is None:
+    if args.init_std is not None:  # a new run: main() refuses --init-std with --resume
         set_exploration_std(sac.actor, args.init_std)
     buf = ReplayBuffer(args.buffer, cfg.obs_size, cfg.action_size, seed=args.seed)
     trainer = Trainer(venv, sac, buf, updates_per_step=args.gradient_steps / args.train_freq,
                       learning_starts=args.learning_starts, seed=args.seed, async_physics=not args.sync_physics)
-    if args.init_from is not None and state is None:
-        trainer.random_until = 0  # the warm policy acts from the first step; updates wait for --learning-starts
+    if state is not None or args.init_from is not None:
+        # A resumed or warm-started policy acts from the first step (a warm start's updates
+        # still wait for --learning-starts).
+        trainer.random_until = 0
     if state is not None:
         trainer.timesteps = int(state["timesteps"])
-        trainer.random_until = 0  # the policy acts from the first step of a resumed run
         buf_path = ck.with_name(ck.name.replace("sac_", "sac_replay_buffer_"))
         if buf_path.is_file():
             buf.load_state_dict(th.load(buf_path, map_location="cpu", weights_only=False))
