@@ -43,10 +43,10 @@
 //! 6 speed     every interval is slowed by the factor its fastest joint exceeds
 //!             SPEED_FRACTION of the servo's no-load speed by (>= 1; the strike, from the
 //!             lift-off's end to the kick instant, BalanceOptions::strike_speed_fraction
-//!             instead), that factor spread
-//!             over RETIME_WINDOW_S either side (a running maximum) so the playback speed
-//!             changes gradually; time_scale records the swing's overall stretch (the
-//!             solution is per source frame, so only the times change)
+//!             instead), that factor spread over RETIME_WINDOW_S either side (a running
+//!             maximum) so the playback speed changes gradually; time_scale records the
+//!             swing's overall stretch (the solution is per source frame, so only the
+//!             times change)
 //! 7 ball      where Marta's kicking toe is at the kick instant (BallPlacement::
 //!             KickInstant, the default) or, BallPlacement::FastestLow, where the solved
 //!             swing's toe moves forward fastest while low enough to meet the ball below
@@ -841,10 +841,10 @@ fn default_arm_weight() -> f64 {
 type SpeedRatio<'a> = &'a dyn Fn(usize, &[f64; NV], &[f64; NV], f64) -> f64;
 
 /// Retime `frames` in place so that no joint exceeds its speed bound: every interval is
-/// stretched by its own ratio `ratio(i, prev, next, dt)` (`i` the interval's last frame) (joint speed over its bound; 1 if
-/// under), and that stretch is spread over [`RETIME_WINDOW_S`] either side (a running
-/// maximum over the unscaled time) so that the playback speed changes gradually, never
-/// from one frame to the next. A fast moment (the strike, a quick set-down) is slowed
+/// stretched by its own ratio `ratio(i, prev, next, dt)` (`i` the interval's last frame;
+/// joint speed over its bound, 1 if under), and that stretch is spread over
+/// [`RETIME_WINDOW_S`] either side (a running maximum over the unscaled time) so that the
+/// playback speed changes gradually, never from one frame to the next. A fast moment (the strike, a quick set-down) is slowed
 /// where it happens; the rest keeps its timing. Returns each segment's stretch (its new
 /// length over its old, >= 1).
 fn retime(frames: &mut [Frame], ratio: SpeedRatio<'_>) -> Result<[f64; 3], String> {
