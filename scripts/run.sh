@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The main job: the shipped kick policy (policies/kick-video-ft.onnx: SAC around the human
+# The main job: the shipped kick policy (policies/kick-video-ft48.onnx: SAC around the human
 # kick of video 6_freekick with its strike played faster, trained under domain randomisation
 # and fine-tuned without exploration noise that topples it, policies/README.md) on the
 # simulated robot, through the runtime's control loop (ramp to the start pose, the kick,
@@ -10,4 +10,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 1; }
 cargo build --release --locked -p marta-cli
-./target/release/marta eval --policy policies/kick-video-ft.onnx "$@"
+./target/release/marta eval --policy policies/kick-video-ft48.onnx "$@"
