@@ -844,9 +844,9 @@ type SpeedRatio<'a> = &'a dyn Fn(usize, &[f64; NV], &[f64; NV], f64) -> f64;
 /// stretched by its own ratio `ratio(i, prev, next, dt)` (`i` the interval's last frame;
 /// joint speed over its bound, 1 if under), and that stretch is spread over
 /// [`RETIME_WINDOW_S`] either side (a running maximum over the unscaled time) so that the
-/// playback speed changes gradually, never from one frame to the next. A fast moment (the strike, a quick set-down) is slowed
-/// where it happens; the rest keeps its timing. Returns each segment's stretch (its new
-/// length over its old, >= 1).
+/// playback speed changes gradually, never from one frame to the next. A fast moment (the
+/// strike, a quick set-down) is slowed where it happens; the rest keeps its timing. Returns
+/// each segment's stretch (its new length over its old, >= 1).
 fn retime(frames: &mut [Frame], ratio: SpeedRatio<'_>) -> Result<[f64; 3], String> {
     let n = frames.len();
     let dt: Vec<f64> = (0..n)
