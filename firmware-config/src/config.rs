@@ -622,6 +622,18 @@ pub const UART_BITS_PER_BYTE: u32 = 10;
 /// Frame rate the host asks of a foot board (`FootCommand::SetRate`), Hz.
 pub const FOOT_BOARD_RATE_HZ: u32 = 200;
 
+/// The drivers' staleness window of the IMU, ms: a sample older than this, or one that came
+/// more than this after the sample before it, is stale (the runtime's `DriverOptions`).
+/// An IMU whose period is longer can never be fresh, so `imu.rate_hz` must be above
+/// `1000 / IMU_STALE_AFTER_MS` Hz.
+pub const IMU_STALE_AFTER_MS: u32 = 50;
+
+/// The drivers' staleness window of a foot board, ms (as [`IMU_STALE_AFTER_MS`]).
+pub const FOOT_STALE_AFTER_MS: u32 = 50;
+
+// A foot board at its rate is always fresh.
+const _: () = assert!(1000 / FOOT_BOARD_RATE_HZ < FOOT_STALE_AFTER_MS);
+
 /// Common UART rates a foot board's USB-serial link may run at, bit/s.
 const FOOT_BOARD_BAUDS: [u32; 11] = [
     9_600, 19_200, 38_400, 57_600, 115_200, 230_400, 460_800, 921_600, 1_000_000, 2_000_000, 3_000_000,
@@ -979,6 +991,16 @@ impl Validator<'_> {
             self.push(
                 key_at(self, "rate_hz"),
                 format!("imu.rate_hz: {} is outside the UM7's 1..=255 Hz", raw.rate_hz),
+            );
+        } else if raw.rate_hz * IMU_STALE_AFTER_MS <= 1000 {
+            self.push(
+                key_at(self, "rate_hz"),
+                format!(
+                    "imu.rate_hz: {} Hz is a sample every {:.1} ms, not inside the drivers' {IMU_STALE_AFTER_MS} ms staleness window (the fall check would run on old samples): at least {} Hz",
+                    raw.rate_hz,
+                    1000.0 / f64::from(raw.rate_hz),
+                    1000 / IMU_STALE_AFTER_MS + 1
+                ),
             );
         } else if raw.baud > 0
             && u64::from(raw.rate_hz) * u64::from(UM7_SAMPLE_BYTES * UART_BITS_PER_BYTE) > u64::from(raw.baud)

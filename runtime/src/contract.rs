@@ -76,6 +76,15 @@ pub const RESTAMP_COMMAND: &str = ".venv/bin/marta-export --restamp FILE.onnx";
 /// so a faster policy could never get fresh joint readings.
 pub const MAX_RATE_HZ: f64 = 1000.0;
 
+/// The longest clip a policy may name (`marta.clip_duration_s`), s: ten minutes, far
+/// beyond any kick (the thesis's is 1.24 s), and the bound of `marta eval --seconds`. A
+/// longer value is refused on load, so no run's length comes unbounded from a file.
+pub const MAX_CLIP_DURATION_S: f64 = 600.0;
+
+/// The longest stand a policy may have trained on after its kick (`marta.trained_stand_s`),
+/// s: the bound of `marta run --settle` and `marta eval --settle`, which default to it.
+pub const MAX_TRAINED_STAND_S: f64 = 60.0;
+
 /// How far a start pose value may lie outside its joint's limits, rad: the metadata
 /// writes poses with 6 decimals, so a pose clamped to a limit may round 5e-7 past it (the
 /// guard clamps it back onto the limit).
@@ -184,9 +193,17 @@ Pid { p: P, i: I, d: D } or Compliance { slope: S, margin: M }; VOLTS the joint'
 decimals), nothing between items";
 
 /// `marta.sensor_sampling` of a policy trained on what the drivers deliver: each
-/// device's latest sample, at its configured rate (the UM7 at `[imu] rate_hz`, each foot
-/// board at `[feet] rate_hz` of `marta.toml`); the runtime's drivers and the simulator
-/// both deliver this.
+/// device's latest sample, at its rate (the UM7 at `[imu] rate_hz` of `marta.toml`, each
+/// foot board at [`FOOT_BOARD_RATE_HZ`](marta_config::config::FOOT_BOARD_RATE_HZ), 200 Hz,
+/// which the host asks of the board); the runtime's drivers and the simulator both deliver
+/// this. A latest sample is at most one device period old at the read in simulation; on
+/// the robot the drivers mark it stale past
+/// [`IMU_STALE_AFTER_MS`](marta_config::config::IMU_STALE_AFTER_MS) /
+/// [`FOOT_STALE_AFTER_MS`](marta_config::config::FOOT_STALE_AFTER_MS) (50 ms; the guard
+/// faults after `imu_stale_ms` / `foot_stale_ms` of stale samples). The UM7's accelerometer
+/// and gyro are its processed (calibrated, unfiltered) values of one instant; its
+/// quaternion is the output of its on-board EKF (filtered), which the simulators stand in
+/// for with the true orientation plus noise.
 pub const SENSOR_SAMPLING_LATEST: &str = "latest";
 
 /// `marta.sensor_sampling` of a policy trained before the simulator sampled like the
@@ -741,6 +758,13 @@ impl Contract {
                 if !(d >= 0.0) {
                     return Err(invalid(keys::CLIP_DURATION, &v, "a clip duration is >= 0 s"));
                 }
+                if !(d <= MAX_CLIP_DURATION_S) {
+                    return Err(invalid(
+                        keys::CLIP_DURATION,
+                        &v,
+                        &format!("a clip lasts at most {MAX_CLIP_DURATION_S} s"),
+                    ));
+                }
                 d
             }
         };
@@ -843,6 +867,13 @@ impl Contract {
                     let x = finite(keys::TRAINED_STAND, &v)?;
                     if !(x >= 0.0) {
                         return Err(invalid(keys::TRAINED_STAND, &v, "a stand is >= 0 s"));
+                    }
+                    if !(x <= MAX_TRAINED_STAND_S) {
+                        return Err(invalid(
+                            keys::TRAINED_STAND,
+                            &v,
+                            &format!("a stand lasts at most {MAX_TRAINED_STAND_S} s"),
+                        ));
                     }
                     Some(x)
                 }
@@ -968,9 +999,20 @@ impl Contract {
             return Some(e.to_string());
         }
         let d = self.clip_duration_s;
+        if !(d > 0.0) {
+            // No clip: nothing to schedule over, so one phase from 0 (the settle and every
+            // cycle run it).
+            return g.phases.get(1).map(|p| {
+                format!(
+                    "gain profile phase \"{}\" starts at {} s, but the policy has no clip (clip_duration_s 0): \
+                     a policy without a clip has one gain phase, from 0 s",
+                    p.name, p.from_s
+                )
+            });
+        }
         g.phases
             .iter()
-            .find(|p| d > 0.0 && !(p.from_s.is_finite() && p.from_s < d))
+            .find(|p| !(p.from_s.is_finite() && p.from_s < d))
             .map(|p| {
                 format!(
                     "gain profile phase \"{}\" starts at {} s, at or after the clip's end ({d} s)",

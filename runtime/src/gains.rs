@@ -83,6 +83,7 @@ impl PositionGains {
 /// next phase starts, every MX joint runs with `p_gain[j]` and `d_gain[j]` (the configured D
 /// without one).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GainPhase {
     /// Name of the phase, for people (`"double_support"`, `"single_support"`, ...).
     pub name: String,
@@ -98,6 +99,7 @@ pub struct GainPhase {
 
 /// A servo stiffness schedule over a clip's time. The first phase starts at 0.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GainProfile {
     /// Phases in time order.
     pub phases: Vec<GainPhase>,
@@ -219,9 +221,53 @@ impl GainProfile {
         Ok(())
     }
 
+    /// What the buses of `cfg` cannot take of this schedule, found before torque is on: a
+    /// D gain other than the configured one for a servo on a Protocol 2.0 bus (the 2.0 D
+    /// gain has no known scale from the 1.0 register the schedule is written in, so the
+    /// driver refuses that write; refused here, a kick never stops at its first gain
+    /// change). `None` when every phase can be written.
+    pub fn bus_problem(&self, cfg: &RobotConfig) -> Option<String> {
+        let configured = configured_d_gains(cfg);
+        for phase in &self.phases {
+            let Some(d) = phase.d_gain else { continue };
+            for (j, joint) in cfg.joints.iter().enumerate() {
+                let bus = &cfg.buses[joint.bus];
+                if joint.gains.p().is_some()
+                    && bus.protocol == marta_config::servo::Protocol::V2
+                    && d[j] != configured[j]
+                {
+                    return Some(format!(
+                        "gain profile phase \"{}\": joint {} (bus {}, servo ID {}) is on a Protocol 2.0 bus, whose servos keep their configured D {} (the 2.0 D gain has no known scale from the 1.0 register), and the phase sets D {}",
+                        phase.name, joint.name, bus.name, joint.id, configured[j], d[j]
+                    ));
+                }
+            }
+        }
+        None
+    }
+
     /// Start time of the last phase, s (where the schedule stops changing).
     pub fn last_change_s(&self) -> f64 {
         self.phases.last().map_or(0.0, |p| p.from_s)
+    }
+
+    /// Per joint, the seconds of a kick of `clip_s` seconds (clip time 0 to `clip_s`) plus a
+    /// settle of `settle_s` (which runs at the clip-time-0 phase: the deployed loop's
+    /// settle holds the phase at 0) that the servo spends above its `configured` P gain.
+    /// 0 for a joint without a P gain (AX-12: `configured` 0 and the profile's 0).
+    pub fn seconds_above(&self, configured: &[u8; JOINT_COUNT], clip_s: f64, settle_s: f64) -> [f64; JOINT_COUNT] {
+        let mut out = [0.0; JOINT_COUNT];
+        for (k, phase) in self.phases.iter().enumerate() {
+            let start = phase.from_s.clamp(0.0, clip_s);
+            let end = self.phases.get(k + 1).map_or(clip_s, |n| n.from_s.clamp(0.0, clip_s));
+            let span = (end - start).max(0.0) + if k == 0 { settle_s.max(0.0) } else { 0.0 };
+            for (j, o) in out.iter_mut().enumerate() {
+                if phase.p_gain[j] > configured[j] {
+                    *o += span;
+                }
+            }
+        }
+        out
     }
 }
 
@@ -311,6 +357,39 @@ mod tests {
 
     fn cfg() -> RobotConfig {
         marta_config::load(marta_config::default_config_path()).unwrap()
+    }
+
+    #[test]
+    fn seconds_above_the_configured_gain_count_each_phase_and_the_settle() {
+        let mut configured = [0u8; JOINT_COUNT];
+        configured[0] = 64;
+        configured[1] = 64;
+        let phase = |name: &str, from_s: f64, p0: u8, p1: u8| {
+            let mut p_gain = [0u8; JOINT_COUNT];
+            p_gain[0] = p0;
+            p_gain[1] = p1;
+            GainPhase {
+                name: name.into(),
+                from_s,
+                p_gain,
+                d_gain: None,
+            }
+        };
+        let profile = GainProfile {
+            phases: vec![
+                phase("stiff", 0.0, 254, 64),
+                phase("swing", 1.0, 254, 254),
+                phase("out", 3.0, 64, 32),
+            ],
+        };
+        let s = profile.seconds_above(&configured, 4.0, 2.0);
+        // Joint 0: [0, 3) of the clip and the 2 s settle at phase 0; joint 1: [1, 3) only.
+        assert_eq!(s[0], 5.0);
+        assert_eq!(s[1], 2.0);
+        assert!(s[2..].iter().all(|&v| v == 0.0));
+        // A clip shorter than the schedule: phases past its end count nothing.
+        let s = profile.seconds_above(&configured, 0.5, 0.0);
+        assert_eq!((s[0], s[1]), (0.5, 0.0));
     }
 
     #[test]

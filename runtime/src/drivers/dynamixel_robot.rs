@@ -66,9 +66,10 @@ pub struct DriverOptions {
     pub bus: BusConfig,
     /// Cycles between individual polls of a servo that stopped answering.
     pub probe_every: u32,
-    /// An IMU sample older than this is stale.
+    /// An IMU sample older than this, or that came more than this after the one before
+    /// it (a device slower than its window), is stale.
     pub imu_stale_after: Duration,
-    /// A foot-board sample older than this is stale.
+    /// A foot-board sample older than this, or late after its predecessor, is stale.
     pub foot_stale_after: Duration,
     /// Foot-board frame rate asked for at start, Hz.
     pub foot_rate_hz: u16,
@@ -81,8 +82,8 @@ impl Default for DriverOptions {
         Self {
             bus: BusConfig::default(),
             probe_every: 25,
-            imu_stale_after: Duration::from_millis(50),
-            foot_stale_after: Duration::from_millis(50),
+            imu_stale_after: Duration::from_millis(marta_config::config::IMU_STALE_AFTER_MS.into()),
+            foot_stale_after: Duration::from_millis(marta_config::config::FOOT_STALE_AFTER_MS.into()),
             foot_rate_hz: super::foot_board::DEFAULT_RATE_HZ,
             foot_calibration: [super::foot_board::DEFAULT_CALIBRATION; 2],
         }

@@ -53,6 +53,8 @@ pub const FAULT_FLAGS: u8 = FootStatus::ADC_SATURATED.0 | FootStatus::OVERRUN.0 
 struct Latest {
     frame: Option<WireFrame>,
     at: Option<Instant>,
+    /// The time between the last two frames (the board's measured period).
+    gap: Option<Duration>,
     comm_errors: u32,
     last_error: Option<String>,
 }
@@ -109,7 +111,8 @@ impl FootBoardReader {
     }
 
     /// Copy the latest forces (N) into `out`; stale if no frame arrived within the stale
-    /// time before `now`.
+    /// time before `now`, or if it came more than the stale time after the frame before
+    /// it (a board slower than the window).
     pub fn fill(&self, out: &mut FootFrame, now: Instant) {
         let l = self.latest.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(f) = &l.frame {
@@ -119,7 +122,8 @@ impl FootBoardReader {
             }
             out.status.hw_error = f.status.0 & FAULT_FLAGS;
         }
-        out.status.stale = l.at.is_none_or(|t| now.saturating_duration_since(t) > self.stale_after);
+        out.status.stale = l.at.is_none_or(|t| now.saturating_duration_since(t) > self.stale_after)
+            || l.gap.is_some_and(|g| g > self.stale_after);
         out.status.comm_errors = l.comm_errors;
     }
 
@@ -161,7 +165,9 @@ fn reader<Q: io::Read>(mut port: Q, side: marta_config::config::Side, latest: &M
                         }
                     }
                     l.frame = Some(f);
-                    l.at = Some(Instant::now());
+                    let now = Instant::now();
+                    l.gap = l.at.map(|t| now.saturating_duration_since(t));
+                    l.at = Some(now);
                 }
                 Err(e) => {
                     l.comm_errors = l.comm_errors.saturating_add(1);

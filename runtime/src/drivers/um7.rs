@@ -18,7 +18,8 @@
 //! Axes and units: the sample is given in the UM7's own axes (`marta.toml`'s
 //! `mounting_rpy_deg` relates them to the torso), converted to SI by
 //! [`crate::um7::Readings`]: rad/s, m/s^2 (specific force), unit quaternion `[w, x, y, z]`.
-//! A sample is stale when no complete one arrived within the stale time.
+//! A sample is stale when no complete one arrived within the stale time, or when it came
+//! more than the stale time after the one before it (a UM7 slower than the window).
 
 use std::io;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -51,6 +52,8 @@ struct Latest {
     readings: Readings,
     /// When the last complete sample (gyro, accel and quaternion all updated) arrived.
     at: Option<Instant>,
+    /// The time between the last two complete samples (the device's measured period).
+    gap: Option<Duration>,
     fresh: [bool; 3],
     comm_errors: u32,
     health: u32,
@@ -142,11 +145,14 @@ impl Um7Reader {
     }
 
     /// Copy the latest sample into `out`; stale if none arrived within the stale time
-    /// before `now`.
+    /// before `now`, or if it came more than the stale time after the one before it: a
+    /// UM7 streaming slower than the window (misprovisioned, a failing link) is stale,
+    /// not fresh half of the time, so the guard's IMU fault sees it.
     pub fn fill(&self, out: &mut ImuFrame, now: Instant) {
         let l = self.latest.lock().unwrap_or_else(|p| p.into_inner());
         let fresh =
-            l.at.is_some_and(|t| now.saturating_duration_since(t) <= self.stale_after);
+            l.at.is_some_and(|t| now.saturating_duration_since(t) <= self.stale_after)
+                && l.gap.is_none_or(|g| g <= self.stale_after);
         if let Some(s) = l.readings.imu_sample() {
             out.specific_force_m_s2 = s.accel_m_s2.map(|v| v as f32);
             out.angular_rate_rad_s = s.gyro_rad_s.map(|v| v as f32);
@@ -193,7 +199,9 @@ fn absorb(latest: &Mutex<Latest>, p: &um7::Packet<'_>) {
     }
     if l.fresh.iter().all(|&f| f) {
         l.fresh = [false; 3];
-        l.at = Some(Instant::now());
+        let now = Instant::now();
+        l.gap = l.at.map(|t| now.saturating_duration_since(t));
+        l.at = Some(now);
     }
 }
 
