@@ -2,9 +2,8 @@
 """MuJoCo speed reference for the rapier simulator (sim/): the same robot, world and
 standing task, stepped by MuJoCo.
 
-    python3 -m venv /tmp/mjvenv
-    /tmp/mjvenv/bin/pip install -r scripts/requirements-bench.txt
-    /tmp/mjvenv/bin/python scripts/bench_mujoco.py [--seconds 10] [--processes 1 2]
+    bash scripts/setup-python.sh --mujoco     # .venv-mujoco, requirements-mujoco.txt
+    .venv-mujoco/bin/python scripts/bench_mujoco.py [--seconds 10] [--processes 1 2]
 
 What it builds (the world of sim/src/robot.rs):
   * marta.urdf loaded by MuJoCo's URDF importer (one body per link, collision geoms

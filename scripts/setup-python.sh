@@ -26,8 +26,30 @@ setup_pose() {
     echo "$want_pose" > .venv-pose/.requirements.sha256
   fi
 }
+# The MuJoCo environment (.venv-mujoco, requirements-mujoco.txt: mujoco, numpy; `marta eval
+# --engine mujoco` and `marta bench sim --mujoco` run tools/mujoco and scripts/bench_mujoco.py
+# from it). Same stamping. `setup-python.sh --mujoco` makes only this one.
+setup_mujoco() {
+  if [ ! -x .venv-mujoco/bin/python ]; then
+    echo "setup-python: creating .venv-mujoco" >&2
+    python3 -m venv .venv-mujoco
+  fi
+  want_mj=$(sha256sum requirements-mujoco.txt | cut -d' ' -f1)
+  have_mj=$(cat .venv-mujoco/.requirements.sha256 2>/dev/null || true)
+  if [ "$want_mj" != "$have_mj" ]; then
+    echo "setup-python: installing requirements-mujoco.txt into .venv-mujoco" >&2
+    .venv-mujoco/bin/python -m pip install --quiet --upgrade pip
+    .venv-mujoco/bin/python -m pip install --quiet -r requirements-mujoco.txt
+    echo "$want_mj" > .venv-mujoco/.requirements.sha256
+  fi
+}
 if [ "${1:-}" = "--pose" ]; then
   setup_pose
+setup_mujoco
+  exit 0
+fi
+if [ "${1:-}" = "--mujoco" ]; then
+  setup_mujoco
   exit 0
 fi
 if [ ! -x .venv/bin/python ]; then
@@ -67,3 +89,4 @@ if ! .venv/bin/python -c "import marta_policy" 2>/dev/null; then
   .venv/bin/python -m pip install --quiet --no-deps -e policy-export
 fi
 setup_pose
+setup_mujoco

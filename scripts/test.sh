@@ -8,6 +8,8 @@ command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://ru
 command -v python3 >/dev/null || { echo "python3 not found (needed by the URDF generator check)" >&2; exit 1; }
 # The pose extractor's environment first: the CLI tests of `marta motion from-video` run it.
 bash scripts/setup-python.sh --pose
+# The MuJoCo environment too: the CLI tests of `marta eval --engine mujoco` run its world.
+bash scripts/setup-python.sh --mujoco
 # The pyo3 binding (sim/python, marta-sim-py) is an extension module: it is tested from
 # Python below, after setup-python.sh built it into .venv.
 cargo test --workspace --exclude marta-sim-py --locked "$@"
@@ -21,3 +23,7 @@ bash scripts/setup-python.sh
 # tools/pose/tests runs the pose extractor from .venv-pose (6_freekick against its committed
 # landmark file, and bad input).
 .venv/bin/python -m pytest -q hil-tests/python sim/python/tests policy-export/tests tools/pose/tests
+# The MuJoCo world of `marta eval --engine mujoco` (tools/mujoco), from .venv-mujoco: it stands,
+# weighs what the URDF says, its servos, ball roll and bounce follow their datasheets, the
+# wire refuses bad requests.
+.venv-mujoco/bin/python -m pytest -q tools/mujoco/tests

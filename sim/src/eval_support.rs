@@ -7,7 +7,7 @@
 use marta_config::config::RobotConfig;
 use marta_config::JOINT_COUNT;
 use marta_runtime::safety::{tilt_rad_f64, Posture, SafetyLimits};
-use nalgebra::Point3;
+use nalgebra::{Isometry3, Point3};
 
 use crate::model::RobotModel;
 use crate::motion::keypoints::{Keypoint, MartaPoints};
@@ -57,6 +57,8 @@ pub struct EvalProbe {
     fall: Vec<(usize, f64)>,
     torso_standing_z: f64,
     limits: SafetyLimits,
+    /// The IMU's link and its mounting in it.
+    imu: (usize, Isometry3<f64>),
 }
 
 impl EvalProbe {
@@ -81,6 +83,7 @@ impl EvalProbe {
             fall,
             torso_standing_z: stand[torso].translation.z,
             limits: cfg.safety,
+            imu: model.imu,
         })
     }
 
@@ -124,26 +127,53 @@ impl EvalProbe {
 
     /// The state now.
     pub fn snapshot(&self, robot: &SimRobot) -> Snapshot {
-        let xyz = |p: Point3<f64>| [p.x, p.y, p.z];
-        let torso = robot.link_pose(self.torso);
-        let q = robot.imu_orientation();
-        let ankle = |(l, p): (usize, Point3<f64>)| xyz(robot.link_pose(l) * p);
-        Snapshot {
+        self.snapshot_of(&LinkState {
             t_s: robot.time_s(),
-            pelvis: xyz(Point3::from(robot.link_pose(0).translation.vector)),
+            pose: &|l| robot.link_pose(l),
+            foot_ball_m: self.foot_ball_distance(robot),
+            ball: robot.ball_pose().map(|b| b.translation.vector.into()),
+            q: std::array::from_fn(|j| robot.joint_state(j).angle),
+        })
+    }
+
+    /// The state of any engine's robot from its links' world poses (the model's link
+    /// order), with the same definitions as [`EvalProbe::snapshot`]: the engine gives the
+    /// geometry, the probe the metrics.
+    pub fn snapshot_of(&self, s: &LinkState) -> Snapshot {
+        let xyz = |p: Point3<f64>| [p.x, p.y, p.z];
+        let torso = (s.pose)(self.torso);
+        let q = (s.pose)(self.imu.0).rotation * self.imu.1.rotation;
+        let ankle = |(l, p): (usize, Point3<f64>)| xyz((s.pose)(l) * p);
+        Snapshot {
+            t_s: s.t_s,
+            pelvis: xyz(Point3::from((s.pose)(0).translation.vector)),
             ankles: [ankle(self.ankles[0]), ankle(self.ankles[1])],
             torso_z_m: torso.translation.z,
             tilt_rad: tilt_rad_f64(&[q.w, q.i, q.j, q.k]),
             min_fall_ratio: self
                 .fall
                 .iter()
-                .map(|&(l, h)| robot.link_pose(l).translation.z / h)
+                .map(|&(l, h)| (s.pose)(l).translation.z / h)
                 .fold(f64::INFINITY, f64::min),
-            foot_ball_m: self.foot_ball_distance(robot),
-            ball: robot.ball_pose().map(|b| xyz(Point3::from(b.translation.vector))),
-            q: std::array::from_fn(|j| robot.joint_state(j).angle),
+            foot_ball_m: s.foot_ball_m,
+            ball: s.ball.map(|b| [b.x, b.y, b.z]),
+            q: s.q,
         }
     }
+}
+
+/// What an engine tells of its robot at one instant, for [`EvalProbe::snapshot_of`].
+pub struct LinkState<'a> {
+    /// Simulated time, s.
+    pub t_s: f64,
+    /// World pose of link `l` (the model's link order).
+    pub pose: &'a dyn Fn(usize) -> Isometry3<f64>,
+    /// Right foot to ball distance, m (infinite without a ball).
+    pub foot_ball_m: f64,
+    /// Ball centre, world, m.
+    pub ball: Option<nalgebra::Vector3<f64>>,
+    /// True joint angles, rad, joint order.
+    pub q: [f64; JOINT_COUNT],
 }
 
 #[cfg(test)]

@@ -29,7 +29,7 @@ pub mod servo;
 pub mod stand;
 pub mod virtual_bus;
 
-pub use robot::{JointKind, SimConfig, SimRobot};
+pub use robot::{JointKind, Push, SimConfig, SimRobot};
 
 use marta_runtime::boundary::{FaultKind, RobotError};
 

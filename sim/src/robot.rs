@@ -214,6 +214,20 @@ pub struct SimConfig {
     /// fixed bodies at their start poses, the limbs hang from them (nothing falls: a dry
     /// run on a stand).
     pub hang_pelvis: bool,
+    /// A horizontal push on the torso (`marta eval --push`).
+    pub push: Option<Push>,
+}
+
+/// A horizontal impulse on the torso's centre of mass, applied at the start of the physics
+/// step that begins at `t_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Push {
+    /// When, s of simulated time.
+    pub t_s: f64,
+    /// Impulse, N s.
+    pub impulse_n_s: f64,
+    /// Direction in the world's xy plane, rad from +x toward +y.
+    pub direction_rad: f64,
 }
 
 impl Default for SimConfig {
@@ -238,6 +252,7 @@ impl Default for SimConfig {
             internal_iterations: 8,
             real_time: false,
             hang_pelvis: false,
+            push: None,
         }
     }
 }
@@ -815,6 +830,14 @@ impl SimRobot {
             data.set_motor_max_force(JointAxis::AngX, cmd.max_torque as f32);
         }
         self.apply_rolling_resistance(dt);
+        if let Some(p) = self.sim.push {
+            if self.steps == (p.t_s / dt).round() as u64 {
+                if let Some(torso) = self.model.link_index("torso") {
+                    let j = Vector3::new(p.direction_rad.cos(), p.direction_rad.sin(), 0.0) * p.impulse_n_s;
+                    self.apply_impulse(torso, j);
+                }
+            }
+        }
         self.world.step();
         self.steps += 1;
 

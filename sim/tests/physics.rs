@@ -276,3 +276,46 @@ fn a_joint_moves_its_child_side_and_nothing_else() {
         assert!(!model.moves(waist, link(l)), "waist, {l}");
     }
 }
+
+/// The engine table's servo check (README "Two engines"; MuJoCo's is `marta_mujoco.py
+/// card`): the left knee steps 20 degrees, the robot hung by its pelvis (the leg swings
+/// free), 1 ms steps. It cannot get there faster than at no-load speed all the way, and a
+/// P 64 knee gets there within 0.3 s.
+#[test]
+fn the_knee_steps_20_degrees_no_faster_than_its_no_load_speed() {
+    let cfg = config();
+    let j = cfg.joint_index("LeftKneePitch").unwrap();
+    let mut robot = SimRobot::new(
+        cfg.clone(),
+        SimConfig {
+            hang_pelvis: true,
+            ..SimConfig::noiseless()
+        },
+    )
+    .unwrap();
+    robot.enable(true).unwrap();
+    let mut q = cfg.neutral_pose();
+    let q0 = q[j];
+    let step = 20f64.to_radians();
+    q[j] = q0 + step;
+    robot.write(&JointTargets::from_pose(&q)).unwrap();
+    let (mut t90, mut peak) = (None, 0.0f64);
+    for k in 1..=1000 {
+        robot.step().unwrap();
+        let s = robot.joint_state(j);
+        peak = peak.max(s.velocity.abs());
+        if t90.is_none() && s.angle - q0 >= 0.9 * step {
+            t90 = Some(k as f64 * 1e-3);
+        }
+    }
+    let w0 = cfg.joints[j].motor.no_load_speed_rad_s;
+    let end = (robot.joint_state(j).angle - q[j]).to_degrees();
+    eprintln!(
+        "knee step 20 deg, hung: t90 {t90:?} s, peak {peak:.3} rad/s (no-load {w0:.3}), final error {end:.3} deg"
+    );
+    let t90 = t90.expect("the knee reached 90 % of its step within 1 s");
+    assert!(t90 >= 0.9 * step / w0, "t90 {t90} s: faster than no-load speed allows");
+    assert!(t90 < 0.3, "t90 {t90} s");
+    assert!(peak <= w0 * 1.005, "peak {peak} rad/s above no-load {w0}");
+    assert!(end.abs() < 0.5, "final error {end} deg");
+}

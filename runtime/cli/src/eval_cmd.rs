@@ -14,9 +14,10 @@ use clap::Args;
 use marta_runtime::control::{LoopConfig, StandPose};
 use marta_runtime::recorder::{LogHeader, Record, Recorder};
 use marta_sim::env::HIT_DISPLACEMENT_M;
+use marta_sim::eval::mujoco::{DTerm, MujocoSettings};
 use marta_sim::eval::{
-    aggregate, check_clip, mean_std, run_episodes_recorded, Aggregate, EpisodeMetrics, EpisodeRecorder, EvalSetup,
-    Track,
+    aggregate, check_clip, mean_std, run_episodes_recorded, single_support, Aggregate, Engine, EpisodeMetrics,
+    EpisodeRecorder, EvalSetup, PushSpec, Track,
 };
 use marta_sim::eval_support::EvalProbe;
 use marta_sim::model::RobotModel;
@@ -107,8 +108,79 @@ pub struct EvalArgs {
     /// Domain randomisation: each episode's world (servos, armature, masses, friction,
     /// latency, IMU, ball) drawn from the config's `[randomize]` table and the episode's
     /// seed, as `marta-train --randomize` trains; the draws are in the JSON per episode.
+    /// With `--engine mujoco` the same draws apply where the MuJoCo world models them
+    /// (all but the ball's restitution).
     #[arg(long)]
     pub randomize: bool,
+    /// The physics engine: the project's rapier simulator, or MuJoCo (a model generated
+    /// from the URDF and the config alone, in `.venv-mujoco`: `bash scripts/setup-python.sh
+    /// --mujoco`; `MARTA_MUJOCO_VENV=DIR` names another environment). The episode protocol,
+    /// the control loop and the metrics are the same.
+    #[arg(long, value_enum, default_value_t = EngineArg::Rapier)]
+    pub engine: EngineArg,
+    /// MuJoCo: what the MX-64's D register acts on: the position error's derivative
+    /// (`error`, a goal step kicks it) or the measured position's (`position`).
+    #[arg(long, value_enum, default_value_t = DTermArg::Error)]
+    pub mujoco_d_term: DTermArg,
+    /// MuJoCo: the interval the servo differentiates over, ms, in [1, 100].
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(1.0, 100.0))]
+    pub mujoco_d_interval_ms: f64,
+    /// A horizontal impulse of N_S newton-seconds on the torso's centre of mass at a
+    /// random instant of the reference's single support (its direction random too; both
+    /// drawn from the episode's seed, the same in both engines, listed per episode in the
+    /// JSON), in [0, 20].
+    #[arg(long, value_name = "N_S", allow_hyphen_values = true, value_parser = crate::args::f64_in(0.0, 20.0))]
+    pub push: Option<f64>,
+}
+
+/// `--engine`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EngineArg {
+    /// rapier3d (`sim/`).
+    Rapier,
+    /// MuJoCo (`tools/mujoco/marta_mujoco.py`).
+    Mujoco,
+}
+
+/// `--mujoco-d-term`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DTermArg {
+    /// d(error)/dt.
+    Error,
+    /// -d(position)/dt.
+    Position,
+}
+
+/// The MuJoCo world's settings for `--engine mujoco`, or the error that says what to do.
+fn mujoco_settings(a: &EvalArgs) -> anyhow::Result<MujocoSettings> {
+    let script = crate::paths::in_checkout(marta_sim::eval::mujoco::WORLD_SCRIPT);
+    ensure!(
+        script.is_file(),
+        "--engine mujoco: the MuJoCo world {} was not found: run marta inside a checkout of the project",
+        script.display()
+    );
+    let root = script
+        .ancestors()
+        .nth(3)
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let python = marta_sim::eval::mujoco::python_in(&root);
+    ensure!(
+        python.is_file(),
+        "--engine mujoco: the MuJoCo environment {} is missing: run `bash scripts/setup-python.sh --mujoco` in {}",
+        python.display(),
+        root.display()
+    );
+    Ok(MujocoSettings {
+        python,
+        script,
+        config: a.config.clone(),
+        d_term: match a.mujoco_d_term {
+            DTermArg::Error => DTerm::Error,
+            DTermArg::Position => DTerm::Position,
+        },
+        d_interval_ms: a.mujoco_d_interval_ms,
+    })
 }
 
 /// The shipped reference motion of the policies before the video reference (the DeepMimic
@@ -171,6 +243,17 @@ struct EvalSummary {
     torque_scale: f64,
     /// Episodes drawn from the `[randomize]` ranges.
     randomize: bool,
+    /// The physics engine (`rapier` or `mujoco`).
+    engine: &'static str,
+    /// MuJoCo's servo D-term reading (`--mujoco-d-term`, `--mujoco-d-interval-ms`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mujoco: Option<MujocoSummary>,
+    /// The push's impulse (`--push`), N s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    push_n_s: Option<f64>,
+    /// Per MX servo, the seconds of one kick and its settle spent above its configured P
+    /// gain (the policy's gain schedule against `marta.toml`), joint order.
+    above_configured_p_s: Vec<JointSeconds>,
     /// The ball model: `(mass kg, restitution, rolling resistance)` of the nominal ball.
     ball: BallSummary,
     wall_s: f64,
@@ -181,6 +264,20 @@ struct EvalSummary {
     #[serde(skip_serializing_if = "Vec::is_empty")]
     videos: Vec<Rendered>,
     per_episode: Vec<EpisodeMetrics>,
+}
+
+/// Seconds of one joint.
+#[derive(Debug, Serialize)]
+struct JointSeconds {
+    joint: String,
+    s: f64,
+}
+
+/// The MuJoCo world's servo reading of an evaluation.
+#[derive(Debug, Serialize)]
+struct MujocoSummary {
+    d_term: DTerm,
+    d_interval_ms: f64,
 }
 
 /// The nominal ball of an evaluation (the simulator's `BallModel`).
@@ -271,6 +368,18 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             a.config.display()
         ),
     };
+    let engine = match a.engine {
+        EngineArg::Rapier => Engine::Rapier,
+        EngineArg::Mujoco => Engine::Mujoco(mujoco_settings(&a)?),
+    };
+    let push = a.push.map(|impulse_n_s| PushSpec { impulse_n_s });
+    if push.is_some() {
+        ensure!(
+            single_support(&reference).is_some(),
+            "--push: the reference {} never lifts its kicking foot: there is no single support to push in",
+            reference_path.display()
+        );
+    }
     let model = Arc::new(RobotModel::new(&cfg)?);
     let probe = EvalProbe::new(&cfg, &model)?;
     let setup = EvalSetup {
@@ -283,6 +392,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         seed: a.seed,
         torque_scale: a.torque_scale,
         randomize,
+        engine,
+        push,
     };
     if let Some(dir) = &a.video {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create --video {}", dir.display()))?;
@@ -329,6 +440,18 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         None => Vec::new(),
     };
 
+    let configured = marta_runtime::gains::configured_p_gains(&cfg);
+    let above = contract.gains_for(&cfg).seconds_above(&configured, seconds, settle_s);
+    let above_configured_p_s = cfg
+        .joints
+        .iter()
+        .zip(above)
+        .filter(|(j, _)| j.gains.p().is_some())
+        .map(|(j, s)| JointSeconds {
+            joint: j.name.clone(),
+            s,
+        })
+        .collect();
     let mut summary = summarise(
         &a,
         &reference_path,
@@ -341,6 +464,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     );
     summary.foxglove = foxglove;
     summary.videos = videos;
+    summary.above_configured_p_s = above_configured_p_s;
     if let (Some(dir), false) = (&a.video, a.json) {
         println!("{} animations in {}", summary.videos.len(), dir.display());
     }
@@ -387,6 +511,19 @@ fn summarise(
         threads: a.threads,
         torque_scale: a.torque_scale,
         randomize: a.randomize,
+        engine: match a.engine {
+            EngineArg::Rapier => "rapier",
+            EngineArg::Mujoco => "mujoco",
+        },
+        mujoco: (a.engine == EngineArg::Mujoco).then(|| MujocoSummary {
+            d_term: match a.mujoco_d_term {
+                DTermArg::Error => DTerm::Error,
+                DTermArg::Position => DTerm::Position,
+            },
+            d_interval_ms: a.mujoco_d_interval_ms,
+        }),
+        push_n_s: a.push,
+        above_configured_p_s: Vec::new(),
         ball: {
             let b = marta_sim::robot::BallModel::TURF;
             BallSummary {
@@ -564,7 +701,12 @@ fn print_table(s: &EvalSummary) {
         s.hold_s,
         s.seed,
         s.wall_s,
-        if s.randomize { ", randomised" } else { "" }
+        format!(
+            ", {}{}{}",
+            s.engine,
+            if s.randomize { ", randomised" } else { "" },
+            s.push_n_s.map(|p| format!(", push {p} N s")).unwrap_or_default()
+        )
     );
     let col = |f: Column| {
         let v: Vec<f64> = s.per_episode.iter().filter_map(f).filter(|x| x.is_finite()).collect();
@@ -577,7 +719,9 @@ fn print_table(s: &EvalSummary) {
         "{:<22} {:>10} {:>10} {:>10} {:>10}",
         "metric", "mean", "std", "min", "max"
     );
-    let rows: [(&str, Column); 6] = [
+    let rows: [(&str, Column); 8] = [
+        ("cycle [s]", &|m| Some(m.cycle_s)),
+        ("contact [s]", &|m| m.contact_s),
         ("ball travel [m]", &|m| Some(m.ball_travel_m)),
         ("min foot-ball [m]", &|m| Some(m.min_foot_ball_m)),
         ("chest height [m]", &|m| Some(m.chest_height_m)),
@@ -593,6 +737,16 @@ fn print_table(s: &EvalSummary) {
         "{:<22} {:>9.1}%\n{:<22} {:>9.1}%\n{:<22} {:>10}",
         "upright", s.figures.upright_pct, "hit", s.figures.hit_pct, "faulted", s.figures.faulted
     );
+    let stiff: Vec<&JointSeconds> = s.above_configured_p_s.iter().filter(|j| j.s > 0.0).collect();
+    if let Some(top) = stiff.iter().max_by(|a, b| a.s.total_cmp(&b.s)) {
+        println!(
+            "{} of {} MX servos above their configured P, up to {:.2} s a kick ({})",
+            stiff.len(),
+            s.above_configured_p_s.len(),
+            top.s,
+            top.joint
+        );
+    }
     for m in s.per_episode.iter().filter(|m| !m.faults.is_empty()) {
         println!("episode {} ({}): {}", m.episode, m.ended_by, m.faults.join("; "));
     }

@@ -157,7 +157,8 @@ pub struct BenchSimArgs {
     /// timestep and standing controller, and report the ratio.
     #[arg(long)]
     mujoco: bool,
-    /// Python interpreter for --mujoco (default: the project's .venv, else python3).
+    /// Python interpreter for --mujoco (default: the project's .venv-mujoco, made by `bash
+    /// scripts/setup-python.sh --mujoco`, else python3).
     #[arg(long)]
     python: Option<PathBuf>,
     /// Print JSON.
@@ -331,7 +332,7 @@ fn repo_file(relative: &str) -> PathBuf {
 }
 
 fn run_mujoco(python: Option<&Path>, config: &Path, seconds: f64) -> anyhow::Result<serde_json::Value> {
-    let venv = repo_file(".venv/bin/python");
+    let venv = repo_file(".venv-mujoco/bin/python");
     let python = python
         .map(Path::to_path_buf)
         .unwrap_or(if venv.exists() { venv } else { "python3".into() });

@@ -28,7 +28,7 @@ use marta_config::config::RandomizeRanges;
 use marta_config::RobotConfig;
 use marta_runtime::boundary::{JointTargets, Robot, SensorFrame, SimTruth};
 use marta_runtime::contract::{Contract, ObservationBuilder};
-use marta_runtime::control::{ControlLoop, EndedBy, LoopConfig};
+use marta_runtime::control::{ControlLoop, EndedBy, LoopConfig, LoopError, LoopReport};
 use marta_runtime::policy::{Policy, PolicyError};
 use marta_runtime::recorder::Recorder;
 use marta_runtime::safety::{Guard, SafetyConfig};
@@ -40,7 +40,11 @@ use crate::model::RobotModel;
 use crate::motion::keypoints::Keypoint;
 use crate::motion::reference::ReferenceMotion;
 use crate::randomize::Randomization;
-use crate::{SimConfig, SimError, SimRobot};
+use crate::{Push, SimConfig, SimError, SimRobot};
+
+pub mod mujoco;
+
+use mujoco::{EpisodeWorld, MujocoError, MujocoRobot, MujocoServer, MujocoSettings};
 
 /// Runs whose tracks are kept (for the top-view trajectory plots).
 pub const PLOTTED_RUNS: usize = 20;
@@ -60,6 +64,50 @@ pub enum EvalError {
     /// The policy and the reference motion do not belong together.
     #[error("{0}")]
     Mismatch(String),
+    /// The MuJoCo world failed (start, protocol, or a refused reset).
+    #[error(transparent)]
+    Mujoco(#[from] MujocoError),
+}
+
+/// The physics engine an evaluation runs in.
+#[derive(Debug, Clone, Default)]
+pub enum Engine {
+    /// The project's rapier simulator ([`SimRobot`]).
+    #[default]
+    Rapier,
+    /// MuJoCo, in its own process ([`mujoco`]).
+    Mujoco(MujocoSettings),
+}
+
+impl Engine {
+    /// `"rapier"` or `"mujoco"`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Engine::Rapier => "rapier",
+            Engine::Mujoco(_) => "mujoco",
+        }
+    }
+}
+
+/// `marta eval --push`: a horizontal impulse on the torso at a random instant of the
+/// reference's single support.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PushSpec {
+    /// Impulse, N s.
+    pub impulse_n_s: f64,
+}
+
+/// One episode's push, as applied (in the episode's JSON).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AppliedPush {
+    /// Impulse, N s.
+    pub impulse_n_s: f64,
+    /// Direction in the world's xy plane, rad from +x (the robot's forward) toward +y.
+    pub direction_rad: f64,
+    /// The instant, s of the clip (0 = the kick's first policy cycle, as it happened).
+    pub clip_t_s: f64,
+    /// The instant, s of the episode's clock.
+    pub t_s: f64,
 }
 
 /// One episode's metrics.
@@ -105,6 +153,16 @@ pub struct EpisodeMetrics {
     /// This episode's domain randomisation draw (with `--randomize`; absent otherwise).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub randomization: Option<Randomization>,
+    /// Seconds from the kick's first frame (the first policy cycle) to the last policy
+    /// cycle.
+    pub cycle_s: f64,
+    /// Seconds from the kick's first frame to the first sample with a foot-ball
+    /// contact (right foot within 5 mm of the ball) or, without one, the ball's first
+    /// move of more than [`HIT_DISPLACEMENT_M`]; `None`: never.
+    pub contact_s: Option<f64>,
+    /// The push of `--push` (absent without one).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub push: Option<AppliedPush>,
 }
 
 /// The policy-phase trajectories of one episode kept for the plots: `(pelvis, left
@@ -135,6 +193,46 @@ pub struct EvalSetup<'a> {
     /// Domain randomisation: each episode's world drawn from these ranges (the robot
     /// config's `[randomize]` table) and its seed; `None`: the nominal robot.
     pub randomize: Option<RandomizeRanges>,
+    /// The physics engine.
+    pub engine: Engine,
+    /// A push in each episode's single support.
+    pub push: Option<PushSpec>,
+}
+
+/// Foot-ball distance under which the foot touches the ball, m (`contact_s`).
+pub const CONTACT_DISTANCE_M: f64 = 0.005;
+/// The kicking foot is off the ground (the reference's single support) when its ankle is
+/// this much above where it stands at frame 0, m.
+pub const SWING_CLEARANCE_M: f64 = 0.01;
+
+/// The reference's single support, `(first, last)` clip time, s: the frames where the
+/// right (kicking) ankle is more than [`SWING_CLEARANCE_M`] above its frame-0 height.
+/// `None` when the foot never leaves the ground.
+pub fn single_support(reference: &ReferenceMotion) -> Option<(f64, f64)> {
+    let k = Keypoint::RightAnkle.index();
+    let z0 = reference.frames().first()?.robot_points[k].z;
+    let swing: Vec<f64> = reference
+        .frames()
+        .iter()
+        .filter(|f| f.robot_points[k].z - z0 > SWING_CLEARANCE_M)
+        .map(|f| f.t_s)
+        .collect();
+    Some((*swing.first()?, *swing.last()?))
+}
+
+/// Episode `seed`'s push: a direction and an instant of the single support, drawn from
+/// the seed alone (the same in both engines).
+pub fn draw_push(spec: &PushSpec, window: (f64, f64), seed: u64, clip_start_s: f64) -> AppliedPush {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
+    let clip_t_s = window.0 + (window.1 - window.0) * rng.random::<f64>();
+    let direction_rad = std::f64::consts::TAU * rng.random::<f64>();
+    AppliedPush {
+        impulse_n_s: spec.impulse_n_s,
+        direction_rad,
+        clip_t_s,
+        t_s: clip_start_s + clip_t_s,
+    }
 }
 
 /// A [`SimRobot`] that records a [`Snapshot`] at every `read`.
@@ -239,12 +337,21 @@ pub fn run_episodes_recorded(
     std::thread::scope(|s| {
         for _ in 0..threads.clamp(1, episodes.max(1)) {
             s.spawn(|| {
-                let mut policy = match Policy::from_bytes(policy_path, bytes, expected) {
+                let started = Policy::from_bytes(policy_path, bytes, expected)
+                    .map_err(EvalError::from)
+                    .and_then(|p| {
+                        let server = match &setup.engine {
+                            Engine::Rapier => None,
+                            Engine::Mujoco(m) => Some(MujocoServer::start(m, setup.model)?),
+                        };
+                        Ok((p, server))
+                    });
+                let (mut policy, mut server) = match started {
                     Ok(p) => p,
                     Err(e) => {
                         let i = next.fetch_add(1, Ordering::Relaxed);
                         if i < episodes {
-                            results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(Err(e.into()));
+                            results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(Err(e));
                         }
                         return;
                     }
@@ -254,7 +361,7 @@ pub fn run_episodes_recorded(
                     if i >= episodes {
                         return;
                     }
-                    let r = episode_recorded(setup, &mut policy, i, recorder);
+                    let r = episode_in(setup, &mut policy, i, recorder, server.as_mut());
                     results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(r);
                     done();
                 }
@@ -297,6 +404,11 @@ pub struct Aggregate {
     pub chest_height_m: f64,
     /// Episodes that ended by a fault or an error.
     pub faulted: usize,
+    /// Mean kick duration as played, s ([`EpisodeMetrics::cycle_s`]).
+    pub cycle_s: f64,
+    /// Mean time from the kick's first frame to the foot-ball contact, s, over the
+    /// episodes with one ([`EpisodeMetrics::contact_s`]).
+    pub contact_s: Option<f64>,
 }
 
 /// The figures of `per_episode`.
@@ -317,13 +429,15 @@ pub fn aggregate(per_episode: &[EpisodeMetrics]) -> Aggregate {
             .iter()
             .filter(|m| m.ended_by != EndedBy::Completed.as_str())
             .count(),
+        cycle_s: mean_std(per_episode.iter().map(|m| m.cycle_s)).0,
+        contact_s: finite(mean_std(per_episode.iter().filter_map(|m| m.contact_s)).0),
     }
 }
 
-/// Run episode `i` (seed `seed + i`) with `policy`: its metrics, and its track when it is one
-/// of the first [`PLOTTED_RUNS`].
+/// Run episode `i` (seed `seed + i`) with `policy` in rapier: its metrics, and its track
+/// when it is one of the first [`PLOTTED_RUNS`].
 pub fn episode(s: &EvalSetup, policy: &mut Policy, i: usize) -> EpisodeResult {
-    episode_recorded(s, policy, i, None)
+    episode_in(s, policy, i, None, None)
 }
 
 /// [`episode`], its records handed to `recorder`, if any.
@@ -332,6 +446,52 @@ pub fn episode_recorded(
     policy: &mut Policy,
     i: usize,
     recorder: Option<&dyn EpisodeRecorder>,
+) -> EpisodeResult {
+    episode_in(s, policy, i, recorder, None)
+}
+
+/// The loop of one episode on any robot, its records handed to `recorder`.
+fn run_loop<R: Robot>(
+    s: &EvalSetup,
+    policy: &mut Policy,
+    robot: &mut R,
+    ball_offset: [f64; 3],
+    i: usize,
+    recorder: Option<&dyn EpisodeRecorder>,
+) -> Result<LoopReport, LoopError<R::Error>> {
+    let neutral: [f32; marta_config::JOINT_COUNT] = std::array::from_fn(|j| s.cfg.neutral_pose()[j] as f32);
+    let guard = Guard::new(s.cfg, SafetyConfig::new(s.cfg, s.period_s), &neutral);
+    let builder = ObservationBuilder::new(s.cfg, ball_offset.map(|v| v as f32));
+    let stop = AtomicBool::new(false);
+    let mut log = recorder.and_then(|r| r.start(i));
+    let result = ControlLoop::new(s.cfg, policy, builder, guard, log.as_mut(), s.lc.clone()).run(robot, &stop);
+    if let (Some(r), Some(l)) = (recorder, log) {
+        r.finish(i, l);
+    }
+    result
+}
+
+/// What a loop returned, engine aside: `(ramp, policy, hold cycles, ended_by, faults)`.
+fn loop_outcome<E: std::fmt::Display>(result: &Result<LoopReport, E>) -> (u64, u64, u64, String, Vec<String>) {
+    match result {
+        Ok(r) => (
+            r.ramp_cycles,
+            r.cycles,
+            r.hold_cycles,
+            r.ended_by.to_string(),
+            r.faults.clone(),
+        ),
+        Err(e) => (0, 0, 0, "error".to_string(), vec![e.to_string()]),
+    }
+}
+
+/// Episode `i` in the setup's engine (`server`: this thread's MuJoCo world).
+fn episode_in(
+    s: &EvalSetup,
+    policy: &mut Policy,
+    i: usize,
+    recorder: Option<&dyn EpisodeRecorder>,
+    server: Option<&mut MujocoServer>,
 ) -> EpisodeResult {
     let seed = s.seed.wrapping_add(i as u64);
     // The policy's ball offset (the contract's one value): where the ball is, and what
@@ -342,43 +502,58 @@ pub fn episode_recorded(
         .randomize
         .as_ref()
         .map(|r| Randomization::sample(r, seed, s.model.links.len()));
-    let sim = SimConfig {
-        seed,
-        ball_offset_m: ball_offset,
-        torque_scale: s.torque_scale,
-        randomization: randomization.clone(),
-        ..SimConfig::default()
+    let push = match (&s.push, single_support(s.reference)) {
+        (Some(p), Some(w)) => Some(draw_push(p, w, seed, s.lc.ramp_s)),
+        (Some(_), None) => {
+            return Err(EvalError::Mismatch(format!(
+                "--push: the reference {} never lifts its kicking foot (no single support to push in)",
+                s.reference.meta.clip_id
+            )))
+        }
+        (None, _) => None,
     };
-    let robot = SimRobot::with_model(s.cfg.clone(), s.model.clone(), sim)?;
-    let start = s.probe.snapshot(&robot);
     let cycles = (s.lc.ramp_s + s.lc.settle_s + s.lc.hold_s) / s.period_s + s.lc.kick_ns as f64 * 1e-9 / s.period_s;
-    let mut rec = Recording {
-        robot,
-        probe: s.probe,
-        samples: Vec::with_capacity(cycles as usize + 4),
+    let (start, samples, outcome) = match server {
+        None => {
+            let sim = SimConfig {
+                seed,
+                ball_offset_m: ball_offset,
+                torque_scale: s.torque_scale,
+                randomization: randomization.clone(),
+                push: push.map(|p| Push {
+                    t_s: p.t_s,
+                    impulse_n_s: p.impulse_n_s,
+                    direction_rad: p.direction_rad,
+                }),
+                ..SimConfig::default()
+            };
+            let robot = SimRobot::with_model(s.cfg.clone(), s.model.clone(), sim)?;
+            let start = s.probe.snapshot(&robot);
+            let mut rec = Recording {
+                robot,
+                probe: s.probe,
+                samples: Vec::with_capacity(cycles as usize + 4),
+            };
+            let result = run_loop(s, policy, &mut rec, ball_offset, i, recorder);
+            (start, rec.samples, loop_outcome(&result))
+        }
+        Some(server) => {
+            let world = EpisodeWorld {
+                seed,
+                ball_offset_m: ball_offset,
+                torque_scale: s.torque_scale,
+                randomization: randomization.as_ref(),
+                push: push.map(|p| (p.t_s, p.impulse_n_s, p.direction_rad)),
+            };
+            let mut robot = MujocoRobot::reset(server, s.probe, s.model, &world)?;
+            let result = run_loop(s, policy, &mut robot, ball_offset, i, recorder);
+            let mut samples = std::mem::take(&mut robot.samples);
+            let start = samples.remove(0);
+            (start, samples, loop_outcome(&result))
+        }
     };
-    let neutral: [f32; marta_config::JOINT_COUNT] = std::array::from_fn(|j| s.cfg.neutral_pose()[j] as f32);
-    let guard = Guard::new(s.cfg, SafetyConfig::new(s.cfg, s.period_s), &neutral);
-    let builder = ObservationBuilder::new(s.cfg, ball_offset.map(|v| v as f32));
-    let stop = AtomicBool::new(false);
-    let mut log = recorder.and_then(|r| r.start(i));
-    let result = ControlLoop::new(s.cfg, policy, builder, guard, log.as_mut(), s.lc.clone()).run(&mut rec, &stop);
-    if let (Some(r), Some(l)) = (recorder, log) {
-        r.finish(i, l);
-    }
-    let samples = rec.samples;
+    let (ramp_cycles, policy_cycles, hold_cycles, ended_by, faults) = outcome;
     let end = samples.last().copied().unwrap_or(start);
-
-    let (ramp_cycles, policy_cycles, hold_cycles, ended_by, faults) = match &result {
-        Ok(r) => (
-            r.ramp_cycles,
-            r.cycles,
-            r.hold_cycles,
-            r.ended_by.to_string(),
-            r.faults.clone(),
-        ),
-        Err(e) => (0, 0, 0, "error".to_string(), vec![e.to_string()]),
-    };
 
     let ball0 = start.ball.unwrap_or_default();
     let ball_disp = |s: &Snapshot| {
@@ -433,6 +608,23 @@ pub fn episode_recorded(
             );
         }
     }
+    // Tempo: the kick as played (its policy cycles), and when the foot first met the ball.
+    let cycle_s = policy_cycles as f64 * s.period_s;
+    let contact_s = samples.get(ramp).and_then(|t0| {
+        policy_samples
+            .iter()
+            .find(|p| {
+                p.foot_ball_m < CONTACT_DISTANCE_M
+                    || ball_disp(p).iter().map(|v| v * v).sum::<f64>().sqrt() > HIT_DISPLACEMENT_M
+            })
+            .map(|p| p.t_s - t0.t_s)
+    });
+    // The push was timed from the ramp's nominal end; where the kick really began (a ramp
+    // stretched by the guard's rate limit starts it later) gives its clip time.
+    let push = push.map(|p| AppliedPush {
+        clip_t_s: samples.get(ramp).map_or(p.clip_t_s, |t0| p.t_s - t0.t_s),
+        ..p
+    });
     let m = EpisodeMetrics {
         episode: i,
         seed,
@@ -453,6 +645,9 @@ pub fn episode_recorded(
         ended_by,
         faults,
         randomization,
+        cycle_s,
+        contact_s,
+        push,
     };
     Ok((m, track))
 }

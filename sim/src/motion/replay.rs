@@ -178,6 +178,12 @@ pub struct OpenLoopEpisode {
     pub max_tilt_deg: f64,
     /// Episode time at which the torso first tilted past the upright bound, s.
     pub tilted_at_s: Option<f64>,
+    /// The clip as played, from its first frame to its last, s.
+    pub cycle_s: f64,
+    /// Clip time of the first foot-ball contact (the right foot within
+    /// [`crate::eval::CONTACT_DISTANCE_M`] of the ball, or the ball moved more than
+    /// [`crate::env::HIT_DISPLACEMENT_M`]), s; `None`: never.
+    pub contact_s: Option<f64>,
 }
 
 /// What [`open_loop`] measured over its episodes.
@@ -197,6 +203,10 @@ pub struct OpenLoopReport {
     pub ball_travel_m: f64,
     /// Mean joint-angle RMSE over the clip, deg.
     pub pose_rmse_deg: f64,
+    /// The clip's duration as played, s ([`OpenLoopEpisode::cycle_s`]).
+    pub cycle_s: f64,
+    /// Mean first foot-ball contact, s of the clip, over the episodes with one.
+    pub contact_s: Option<f64>,
     /// The reference's CoM margin per frame (from its retarget record; empty for a
     /// reference without one), m.
     pub com_margin_m: Vec<f64>,
@@ -275,6 +285,7 @@ pub fn open_loop_episode_with(
     let ball0 = start.ball.unwrap_or_default();
     let (mut hit, mut sq, mut nq, mut max_tilt) = (false, 0.0, 0usize, 0.0_f64);
     let mut tilted_at = None;
+    let mut contact_s = None;
     for k in 0..=total {
         let target: [f64; JOINT_COUNT] = if k <= n_ramp {
             let s = min_jerk(k as f64 / n_ramp as f64);
@@ -305,6 +316,13 @@ pub fn open_loop_episode_with(
         if let Some(b) = s.ball {
             let dd = ((b[0] - ball0[0]).powi(2) + (b[1] - ball0[1]).powi(2) + (b[2] - ball0[2]).powi(2)).sqrt();
             hit |= dd > crate::env::HIT_DISPLACEMENT_M;
+            if contact_s.is_none()
+                && in_clip
+                && (s.foot_ball_m < crate::eval::CONTACT_DISTANCE_M || dd > crate::env::HIT_DISPLACEMENT_M)
+            {
+                // The sample after cycle k: clip time (k + 1 - n_ramp) periods.
+                contact_s = Some(((k + 1 - n_ramp) as f64 * OPEN_LOOP_PERIOD_S).min(d));
+            }
         }
         if k > n_ramp && k <= n_ramp + n_clip {
             let t = ((k + 1 - n_ramp) as f64 * OPEN_LOOP_PERIOD_S).min(d - 1e-9);
@@ -330,6 +348,8 @@ pub fn open_loop_episode_with(
         min_fall_ratio: end.min_fall_ratio,
         max_tilt_deg: max_tilt,
         tilted_at_s: tilted_at,
+        cycle_s: d,
+        contact_s,
     })
 }
 
@@ -384,6 +404,11 @@ pub fn open_loop(
         hit_pct: pct(|e| e.hit),
         ball_travel_m: per_episode.iter().map(|e| e.ball_travel_m).sum::<f64>() / n,
         pose_rmse_deg: per_episode.iter().map(|e| e.pose_rmse_deg).sum::<f64>() / n,
+        cycle_s: reference.duration_s(),
+        contact_s: {
+            let c: Vec<f64> = per_episode.iter().filter_map(|e| e.contact_s).collect();
+            (!c.is_empty()).then(|| c.iter().sum::<f64>() / c.len() as f64)
+        },
         com_margin_m,
         min_com_margin_m,
         time_scale: balance.map_or(1.0, |b| b.time_scale),
