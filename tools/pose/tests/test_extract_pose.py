@@ -7,9 +7,12 @@ scripts/setup-python.sh makes.
 Tolerance of the landmarks against the committed file
 (sim/data/motion/video/6_freekick.landmarks.json): on the machine that made it the output
 is identical byte for byte (BlazePose on the CPU is deterministic); on another CPU
-TFLite/XNNPACK may pick other kernels (other rounding), so each coordinate may differ by
-up to WORLD_TOL_M in the world landmarks, IMAGE_TOL_PX in the image landmarks and
-VIS_TOL in visibility, and the filled frames must be the same.
+TFLite/XNNPACK picks other kernels (other rounding), and each coordinate may differ. The
+bounds are twice the largest difference measured across kernel choices
+(sim/data/motion/LANDMARKS.md, "Across CPUs"): an AVX2-only AMD EPYC gave 1.064 cm, 9.86
+px, 0.031; the same extractor under qemu-user as a CPU without AVX2 and FMA (SandyBridge)
+1.418 cm, 10.09 px, 0.043; so WORLD_TOL_M 0.03 m, IMAGE_TOL_PX 21 px, VIS_TOL 0.09. The
+filled frames must be the same.
 """
 
 from __future__ import annotations
@@ -26,9 +29,9 @@ EXTRACTOR = ROOT / "tools" / "pose" / "extract_pose.py"
 VIDEO = ROOT / "sim" / "data" / "video" / "6_freekick.mp4"
 COMMITTED = ROOT / "sim" / "data" / "motion" / "video" / "6_freekick.landmarks.json"
 
-WORLD_TOL_M = 0.01
-IMAGE_TOL_PX = 2.0
-VIS_TOL = 0.05
+WORLD_TOL_M = 0.03
+IMAGE_TOL_PX = 21.0
+VIS_TOL = 0.09
 
 
 def run_extractor(video: Path, out: Path) -> subprocess.CompletedProcess:
