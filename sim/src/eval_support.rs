@@ -131,7 +131,7 @@ impl EvalProbe {
             t_s: robot.time_s(),
             pose: &|l| robot.link_pose(l),
             foot_ball_m: self.foot_ball_distance(robot),
-            ball: robot.ball_pose().map(|b| b.translation.vector.into()),
+            ball: robot.ball_pose().map(|b| b.translation.vector),
             q: std::array::from_fn(|j| robot.joint_state(j).angle),
         })
     }

@@ -725,28 +725,32 @@ def card(args) -> int:
     pads = np.array(world.read()["feet"])
     tilt = 2 * math.degrees(math.asin(min(1.0, float(np.linalg.norm(world.d.qpos[4:6])))))
     out["stance_30s"] = {"pelvis_drop_max_m": z0 - zmin, "pad_sum_n": float(pads.sum()), "tilt_deg": tilt}
-    # A servo step: the left knee, 20 degrees, the robot hanging in the air (gravity off).
+    # A servo step: the left knee, 20 degrees from neutral, the robot hung by its pelvis
+    # (the root held where it stands, the leg swinging free under gravity), as rapier's
+    # sim/tests/physics.rs does it.
     world = World(model, d_term=args.d_term, d_interval_s=args.d_interval_ms * 1e-3)
     world.reset({"seed": 0})
-    g0 = model.model.opt.gravity.copy()
-    model.model.opt.gravity[:] = 0.0
+    root = world.d.qpos[0:7].copy()
+    world.d.qpos[2] += 0.05  # off the floor
+    root[2] += 0.05
     j = [s["name"] for s in model.servo].index("LeftKneePitch")
     goal = np.clip(np.array([s["neutral"] for s in model.servo]), world.lo, world.hi)
     q0 = float(goal[j])
     goal[j] = q0 + math.radians(20.0)
     world.enable(True)
     world.write(goal.tolist())
-    t90, peak = None, 0.0
+    angles, peak = [], 0.0
     for k in range(1, 1001):
         world.step_until(k * 1_000_000)
-        q = float(world._q()[j])
+        world.d.qpos[0:7] = root
+        world.d.qvel[0:6] = 0.0
+        angles.append(float(world._q()[j]))
         peak = max(peak, abs(float(world._w()[j])))
-        if t90 is None and q - q0 >= 0.9 * math.radians(20.0):
-            t90 = k * 1e-3
-    over = math.degrees(float(world._q()[j]) - goal[j])
-    model.model.opt.gravity[:] = g0
-    out["knee_step_20deg"] = {"t90_s": t90, "peak_speed_rad_s": peak, "no_load_speed_rad_s": float(world.w0[j]),
-                              "final_error_deg": over}
+    end = angles[-1]
+    t90 = next((k + 1) * 1e-3 for k, a in enumerate(angles) if a - q0 >= 0.9 * (end - q0))
+    out["knee_step_20deg_hung"] = {"t90_s": t90, "travel_deg": math.degrees(end - q0), "peak_speed_rad_s": peak,
+                                   "no_load_speed_rad_s": float(world.w0[j]),
+                                   "final_error_deg": math.degrees(end - goal[j])}
     # The ball rolled at 1 m/s, and dropped from 2 m (centre 2 m + r up).
     world = World(model)
     world.reset({"seed": 0})

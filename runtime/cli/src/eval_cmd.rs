@@ -175,12 +175,18 @@ fn mujoco_settings(a: &EvalArgs) -> anyhow::Result<MujocoSettings> {
         python,
         script,
         config: a.config.clone(),
-        d_term: match a.mujoco_d_term {
-            DTermArg::Error => DTerm::Error,
-            DTermArg::Position => DTerm::Position,
-        },
+        d_term: a.mujoco_d_term.into(),
         d_interval_ms: a.mujoco_d_interval_ms,
     })
+}
+
+impl From<DTermArg> for DTerm {
+    fn from(a: DTermArg) -> Self {
+        match a {
+            DTermArg::Error => DTerm::Error,
+            DTermArg::Position => DTerm::Position,
+        }
+    }
 }
 
 /// The shipped reference motion of the policies before the video reference (the DeepMimic
@@ -515,11 +521,8 @@ fn summarise(
             EngineArg::Rapier => "rapier",
             EngineArg::Mujoco => "mujoco",
         },
-        mujoco: (a.engine == EngineArg::Mujoco).then(|| MujocoSummary {
-            d_term: match a.mujoco_d_term {
-                DTermArg::Error => DTerm::Error,
-                DTermArg::Position => DTerm::Position,
-            },
+        mujoco: (a.engine == EngineArg::Mujoco).then_some(MujocoSummary {
+            d_term: a.mujoco_d_term.into(),
             d_interval_ms: a.mujoco_d_interval_ms,
         }),
         push_n_s: a.push,
