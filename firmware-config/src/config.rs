@@ -49,6 +49,8 @@ struct RawSafety {
     upright_max_tilt_deg: f64,
     upright_min_height_fraction: f64,
     upright_hold_s: f64,
+    mx64_max_p_gain: u32,
+    mx64_max_d_gain: u32,
 }
 
 #[derive(Debug, Deserialize)]
@@ -183,6 +185,11 @@ pub struct SafetyLimits {
     pub upright_min_height_fraction: f64,
     /// ... judged after a hold of this long at the end of an episode, s.
     pub upright_hold_s: f64,
+    /// The largest P gain register (Protocol 1.0 scale, 1..=254) any gain schedule may
+    /// write to an MX-64: a policy file whose schedule asks for more is refused on load.
+    pub mx64_max_p_gain: u8,
+    /// The largest D gain register (0..=254) a schedule may write to an MX-64.
+    pub mx64_max_d_gain: u8,
 }
 
 /// The `[randomize]` table of `marta.toml`, validated: the spread of the real robot and
@@ -1193,12 +1200,25 @@ impl Validator<'_> {
                 ),
             );
         }
+        let mut cap = |key: &str, v: u32, lo: u32| -> u8 {
+            if (lo..=254).contains(&v) {
+                v as u8
+            } else {
+                let at = self.line_after(&format!("{key} ="), line);
+                self.push(at, format!("safety.{key}: {v} is not a register value in [{lo}, 254]"));
+                254
+            }
+        };
+        let mx64_max_p_gain = cap("mx64_max_p_gain", raw.mx64_max_p_gain, 1);
+        let mx64_max_d_gain = cap("mx64_max_d_gain", raw.mx64_max_d_gain, 0);
         SafetyLimits {
             fall_tilt_rad: raw.fall_tilt_deg.to_radians(),
             fall_height_fraction: raw.fall_height_fraction,
             upright_max_tilt_rad: raw.upright_max_tilt_deg.to_radians(),
             upright_min_height_fraction: raw.upright_min_height_fraction,
             upright_hold_s: raw.upright_hold_s,
+            mx64_max_p_gain,
+            mx64_max_d_gain,
         }
     }
 

@@ -250,7 +250,7 @@ fn cases() -> Vec<Case> {
             name: "no safety table",
             text: {
                 let a = s.find("[safety]").unwrap();
-                let b = a + s[a..].find("upright_hold_s = 2.0").unwrap();
+                let b = a + s[a..].find("mx64_max_d_gain = 192").unwrap();
                 let b = b + s[b..].find('\n').unwrap();
                 format!("{}{}", &s[..a], &s[b..])
             },

@@ -226,8 +226,25 @@ impl GainProfile {
     /// gain has no known scale from the 1.0 register the schedule is written in, so the
     /// driver refuses that write; refused here, a kick never stops at its first gain
     /// change). `None` when every phase can be written.
+    /// It also holds every phase to the `[safety]` caps of `marta.toml`
+    /// (`mx64_max_p_gain`, `mx64_max_d_gain`).
     pub fn bus_problem(&self, cfg: &RobotConfig) -> Option<String> {
         let configured = configured_d_gains(cfg);
+        let caps = (cfg.safety.mx64_max_p_gain, cfg.safety.mx64_max_d_gain);
+        for phase in &self.phases {
+            for (j, joint) in cfg.joints.iter().enumerate() {
+                if joint.servo != marta_config::servo::ServoModel::Mx64 {
+                    continue;
+                }
+                let d = phase.d_gain.map_or(configured[j], |d| d[j]);
+                if phase.p_gain[j] > caps.0 || d > caps.1 {
+                    return Some(format!(
+                        "gain profile phase \"{}\": joint {} (MX-64, servo ID {}) at P {} / D {}, above the [safety] caps mx64_max_p_gain {} / mx64_max_d_gain {} of the robot config",
+                        phase.name, joint.name, joint.id, phase.p_gain[j], d, caps.0, caps.1
+                    ));
+                }
+            }
+        }
         for phase in &self.phases {
             let Some(d) = phase.d_gain else { continue };
             for (j, joint) in cfg.joints.iter().enumerate() {
