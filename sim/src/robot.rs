@@ -216,6 +216,8 @@ pub struct SimConfig {
     pub hang_pelvis: bool,
     /// A horizontal push on the torso (`marta eval --push`).
     pub push: Option<Push>,
+    /// What every MX-64's D register acts on ([`crate::servo::DTermReading`]).
+    pub d_reading: crate::servo::DTermReading,
 }
 
 /// A horizontal impulse on the torso's centre of mass, applied at the start of the physics
@@ -253,6 +255,7 @@ impl Default for SimConfig {
             real_time: false,
             hang_pelvis: false,
             push: None,
+            d_reading: crate::servo::DTermReading::default(),
         }
     }
 }
@@ -1095,6 +1098,7 @@ fn make_servos(cfg: &RobotConfig, sim: &SimConfig) -> Vec<Servo> {
         .map(|(j, jc)| {
             let mut s = Servo::new(jc);
             s.torque_scale = sim.torque_scale;
+            s.d_reading = sim.d_reading;
             if let Some(d) = &sim.randomization {
                 s.torque_scale *= d.stall_torque_scale[j];
                 s.speed_scale = d.no_load_speed_scale[j];

@@ -27,6 +27,27 @@ pub const TORQUE_OFF_FRICTION_NM: f64 = 0.2;
 /// PWM counts of full duty in the MX-series PID output.
 const FULL_DUTY_COUNTS: f64 = 1023.0;
 
+/// What the MX-64's D register acts on, and over what interval: the firmware does not say
+/// (README "What a deployer needs"), so both readings are modelled. The default is the
+/// e-manual's textbook PID: the derivative of the position error over each physics step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DTermReading {
+    /// Differentiate the measured position (`-d(position)/dt`: a goal step does not kick
+    /// it) instead of the error.
+    pub on_position: bool,
+    /// Physics steps between the controller's derivative samples (held in between), >= 1.
+    pub interval_steps: u32,
+}
+
+impl Default for DTermReading {
+    fn default() -> Self {
+        DTermReading {
+            on_position: false,
+            interval_steps: 1,
+        }
+    }
+}
+
 /// Motor command for one physics step: what the rapier motor is set to.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MotorCommand {
@@ -57,8 +78,15 @@ pub struct Servo {
     /// (an AX-12's 1 / compliance slope) (1 = the registers'; the domain randomisation's
     /// draw).
     pub gain_scale: f64,
+    /// What the D register acts on ([`DTermReading`]).
+    pub d_reading: DTermReading,
     integral: f64,
+    /// The differentiated signal at the last derivative sample, ticks.
     prev_error: f64,
+    /// The derivative in force, ticks/s, and the steps since it was sampled.
+    d_held: f64,
+    d_age: u32,
+    d_primed: bool,
 }
 
 impl Servo {
@@ -72,8 +100,12 @@ impl Servo {
             torque_scale: 1.0,
             speed_scale: 1.0,
             gain_scale: 1.0,
+            d_reading: DTermReading::default(),
             integral: 0.0,
             prev_error: 0.0,
+            d_held: 0.0,
+            d_age: 0,
+            d_primed: false,
         }
     }
 
@@ -151,6 +183,9 @@ impl Servo {
         if !self.torque_on {
             self.integral = 0.0;
             self.prev_error = 0.0;
+            self.d_held = 0.0;
+            self.d_age = 0;
+            self.d_primed = false;
             return MotorCommand {
                 target_vel: 0.0,
                 damping: TORQUE_OFF_DAMPING,
@@ -167,9 +202,21 @@ impl Servo {
                 let ki = f64::from(i) * 1000.0 / 2048.0;
                 let kd = f64::from(d) * 4.0 / 1000.0;
                 self.integral = (self.integral + e * dt).clamp(-FULL_DUTY_COUNTS, FULL_DUTY_COUNTS);
-                let de = (e - self.prev_error) / dt;
-                self.prev_error = e;
-                (kp * e + ki * self.integral + kd * de) / FULL_DUTY_COUNTS
+                // The differentiated signal, sampled every `interval_steps` and held.
+                let signal = if self.d_reading.on_position { -f64::from(enc) } else { e };
+                if self.d_reading.on_position && !self.d_primed {
+                    // The first sample after torque on: no derivative of a position from 0.
+                    // (The error reading starts from an error of 0, as it always has.)
+                    self.prev_error = signal;
+                    self.d_primed = true;
+                }
+                self.d_age += 1;
+                if self.d_age >= self.d_reading.interval_steps.max(1) {
+                    self.d_held = (signal - self.prev_error) / (dt * f64::from(self.d_age));
+                    self.prev_error = signal;
+                    self.d_age = 0;
+                }
+                (kp * e + ki * self.integral + kd * self.d_held) / FULL_DUTY_COUNTS
             }
             ServoGains::Compliance { slope, margin } => {
                 let mag = (e.abs() - f64::from(margin)).max(0.0) / f64::from(slope.max(1));
@@ -237,6 +284,57 @@ mod tests {
         let stiff = s.command(-16.0 * tick, 1e-3).target_vel;
         // The knee ships at P = 64 (I = D = 0 or small): twice the P, twice the duty.
         assert!((stiff / soft - 2.0).abs() < 0.05, "{soft} -> {stiff}");
+    }
+
+    #[test]
+    fn the_d_term_reads_the_error_or_the_position_over_its_interval() {
+        let mut knee = knee();
+        // P 1, D 1: nothing saturates (Kp 0.125, Kd 0.004 counts per tick, per tick/s).
+        knee.gains = ServoGains::Pid { p: 1, i: 0, d: 1 };
+        let tick = knee.servo.rad_per_tick();
+        // Duty counts (the joint's sense) of each step's command for encoder positions `at` (ticks), the goal
+        // stepping from 0 to `goal` ticks at step 3.
+        let run = |reading: DTermReading, at: [f64; 6], goal: f64| -> Vec<f64> {
+            let mut s = Servo::new(&knee);
+            s.d_reading = reading;
+            s.torque_on = true;
+            s.set_goal_rad(0.0);
+            let w0 = knee.motor.no_load_speed_rad_s;
+            (0..6)
+                .map(|k| {
+                    if k == 3 {
+                        s.set_goal_rad(goal * tick);
+                    }
+                    s.command(at[k] * tick, 1e-3).target_vel / w0 * 1023.0
+                })
+                .collect()
+        };
+        let still = [0.0; 6];
+        let error = run(DTermReading::default(), still, 40.0);
+        let pos = DTermReading {
+            on_position: true,
+            interval_steps: 1,
+        };
+        let position = run(pos, still, 40.0);
+        // A 40-tick goal step kicks the error's derivative (40 000 ticks/s: 160 counts),
+        // not the position's (only P's 5 counts).
+        assert!(error[3] - error[2] > 150.0, "{error:?}");
+        assert!((position[3] - position[2] - 5.0).abs() < 0.01, "{position:?}");
+        // A 5-tick move at step 3: each step's derivative (20 counts) over 1 ms; sampled
+        // every 3 ms and held, the move is first seen at step 5, a third as steep.
+        let moved = [0.0, 0.0, 0.0, 5.0, 5.0, 5.0];
+        let fast = run(pos, moved, 0.0);
+        let slow = run(
+            DTermReading {
+                on_position: true,
+                interval_steps: 3,
+            },
+            moved,
+            0.0,
+        );
+        assert!((fast[3] - fast[4] + 20.0).abs() < 0.01, "{fast:?}");
+        assert_eq!(slow[3], slow[4], "{slow:?}");
+        assert!((slow[4] - slow[5] - 20.0 / 3.0).abs() < 0.01, "{slow:?}");
     }
 
     #[test]

@@ -58,7 +58,7 @@ Modelling choices (the README's engine table compares the two engines on them):
   change of goal kicks the D term, as a textbook PID on the error does). ``"position"``
   takes the derivative of the measured position instead (no kick on a goal step) and
   ``d_interval_s`` can be longer (a firmware that differences its encoder every 10 ms):
-  both are options of the world (``--mujoco-d-term``, ``--mujoco-d-interval-ms``),
+  both are options of the world (``--d-term``, ``--d-interval-ms``),
   because a kick that stands under only one reading of the D register is a bet on the
   firmware. Stall torque and no-load speed: the datasheets at the bus's supply voltage
   (MX-64: 6.0 N m / 63 rpm at 12 V, 7.3 N m / 78 rpm at 14.8 V, linear between; AX-12:

@@ -118,13 +118,15 @@ pub struct EvalArgs {
     /// the control loop and the metrics are the same.
     #[arg(long, value_enum, default_value_t = EngineArg::Rapier)]
     pub engine: EngineArg,
-    /// MuJoCo: what the MX-64's D register acts on: the position error's derivative
-    /// (`error`, a goal step kicks it) or the measured position's (`position`).
+    /// What the MX-64's D register acts on, in either engine: the position error's
+    /// derivative (`error`, the e-manual's PID: a goal step kicks it) or the measured
+    /// position's (`position`). The firmware does not publish which.
     #[arg(long, value_enum, default_value_t = DTermArg::Error)]
-    pub mujoco_d_term: DTermArg,
-    /// MuJoCo: the interval the servo differentiates over, ms, in [1, 100].
+    pub d_term: DTermArg,
+    /// The interval the servo differentiates over, ms, in [1, 100] (whole physics steps
+    /// of 1 ms).
     #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::args::f64_in(1.0, 100.0))]
-    pub mujoco_d_interval_ms: f64,
+    pub d_interval_ms: f64,
     /// A horizontal impulse of N_S newton-seconds on the torso's centre of mass at a
     /// random instant of the reference's single support (its direction random too; both
     /// drawn from the episode's seed, the same in both engines, listed per episode in the
@@ -142,7 +144,7 @@ pub enum EngineArg {
     Mujoco,
 }
 
-/// `--mujoco-d-term`.
+/// `--d-term`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum DTermArg {
     /// d(error)/dt.
@@ -175,8 +177,8 @@ fn mujoco_settings(a: &EvalArgs) -> anyhow::Result<MujocoSettings> {
         python,
         script,
         config: a.config.clone(),
-        d_term: a.mujoco_d_term.into(),
-        d_interval_ms: a.mujoco_d_interval_ms,
+        d_term: a.d_term.into(),
+        d_interval_ms: a.d_interval_ms,
     })
 }
 
@@ -251,9 +253,8 @@ struct EvalSummary {
     randomize: bool,
     /// The physics engine (`rapier` or `mujoco`).
     engine: &'static str,
-    /// MuJoCo's servo D-term reading (`--mujoco-d-term`, `--mujoco-d-interval-ms`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    mujoco: Option<MujocoSummary>,
+    /// The servos' D-term reading (`--d-term`, `--d-interval-ms`), both engines.
+    d_reading: DReadingSummary,
     /// The push's impulse (`--push`), N s.
     #[serde(skip_serializing_if = "Option::is_none")]
     push_n_s: Option<f64>,
@@ -279,9 +280,9 @@ struct JointSeconds {
     s: f64,
 }
 
-/// The MuJoCo world's servo reading of an evaluation.
+/// The servos' D-term reading of an evaluation.
 #[derive(Debug, Serialize)]
-struct MujocoSummary {
+struct DReadingSummary {
     d_term: DTerm,
     d_interval_ms: f64,
 }
@@ -400,6 +401,10 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         randomize,
         engine,
         push,
+        d_reading: marta_sim::servo::DTermReading {
+            on_position: a.d_term == DTermArg::Position,
+            interval_steps: a.d_interval_ms.round() as u32,
+        },
     };
     if let Some(dir) = &a.video {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create --video {}", dir.display()))?;
@@ -521,10 +526,10 @@ fn summarise(
             EngineArg::Rapier => "rapier",
             EngineArg::Mujoco => "mujoco",
         },
-        mujoco: (a.engine == EngineArg::Mujoco).then_some(MujocoSummary {
-            d_term: a.mujoco_d_term.into(),
-            d_interval_ms: a.mujoco_d_interval_ms,
-        }),
+        d_reading: DReadingSummary {
+            d_term: a.d_term.into(),
+            d_interval_ms: a.d_interval_ms,
+        },
         push_n_s: a.push,
         above_configured_p_s: Vec::new(),
         ball: {

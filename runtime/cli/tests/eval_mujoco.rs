@@ -58,13 +58,10 @@ fn both_engines_run_the_same_episode_protocol_and_the_robot_stands_in_mujoco() {
     let mujoco = json(&eval(&["--engine", "mujoco"]));
     assert_eq!(rapier["engine"], "rapier");
     assert_eq!(mujoco["engine"], "mujoco");
-    assert_eq!(mujoco["mujoco"]["d_term"], "error", "{mujoco}");
+    assert_eq!(mujoco["d_reading"]["d_term"], "error", "{mujoco}");
+    assert_eq!(rapier["d_reading"]["d_term"], "error", "{rapier}");
     // The same figures and the same per-episode keys.
-    let mut top_r = keys(&rapier);
-    top_r.retain(|k| k != "mujoco");
-    let mut top_m = keys(&mujoco);
-    top_m.retain(|k| k != "mujoco");
-    assert_eq!(top_r, top_m);
+    assert_eq!(keys(&rapier), keys(&mujoco));
     let (pr, pm) = (&rapier["per_episode"], &mujoco["per_episode"]);
     for i in 0..2 {
         assert_eq!(keys(&pr[i]), keys(&pm[i]));

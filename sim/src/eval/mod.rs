@@ -197,6 +197,8 @@ pub struct EvalSetup<'a> {
     pub engine: Engine,
     /// A push in each episode's single support.
     pub push: Option<PushSpec>,
+    /// What the rapier servos' D register acts on (MuJoCo's: [`MujocoSettings`]).
+    pub d_reading: crate::servo::DTermReading,
 }
 
 /// Foot-ball distance under which the foot touches the ball, m (`contact_s`).
@@ -525,6 +527,7 @@ fn episode_in(
                     impulse_n_s: p.impulse_n_s,
                     direction_rad: p.direction_rad,
                 }),
+                d_reading: s.d_reading,
                 ..SimConfig::default()
             };
             let robot = SimRobot::with_model(s.cfg.clone(), s.model.clone(), sim)?;
