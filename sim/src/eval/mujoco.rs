@@ -244,8 +244,18 @@ impl MujocoServer {
 }
 
 impl Drop for MujocoServer {
+    /// Ask the world to quit; a process that has not ended after 2 s is killed, so an
+    /// evaluation never waits on a stuck world.
     fn drop(&mut self) {
         let _ = self.send("quit", &json!({"op": "quit"}));
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(2);
+        while std::time::Instant::now() < deadline {
+            match self.child.try_wait() {
+                Ok(Some(_)) | Err(_) => return,
+                Ok(None) => std::thread::sleep(std::time::Duration::from_millis(10)),
+            }
+        }
+        let _ = self.child.kill();
         let _ = self.child.wait();
     }
 }
