@@ -76,6 +76,11 @@ pub const RESTAMP_COMMAND: &str = ".venv/bin/marta-export --restamp FILE.onnx";
 /// so a faster policy could never get fresh joint readings.
 pub const MAX_RATE_HZ: f64 = 1000.0;
 
+/// The farthest a policy's ball may lie from the right ankle, per axis
+/// (`marta.ball_offset_m`), m: a 1 m robot kicks a ball beside its foot; a value beyond
+/// this is a broken file whose `ball_offset` input no training ever saw.
+pub const MAX_BALL_OFFSET_M: f64 = 2.0;
+
 /// The longest clip a policy may name (`marta.clip_duration_s`), s: ten minutes, far
 /// beyond any kick (the thesis's is 1.24 s), and the bound of `marta eval --seconds`. A
 /// longer value is refused on load, so no run's length comes unbounded from a file.
@@ -828,7 +833,16 @@ impl Contract {
                     .split(',')
                     .map(|x| finite(keys::BALL_OFFSET, x))
                     .collect::<Result<Vec<_>, _>>()?;
-                <[f64; 3]>::try_from(xs).map_err(|_| invalid(keys::BALL_OFFSET, &v, "not three numbers x,y,z"))?
+                let xyz =
+                    <[f64; 3]>::try_from(xs).map_err(|_| invalid(keys::BALL_OFFSET, &v, "not three numbers x,y,z"))?;
+                if !xyz.iter().all(|c| c.abs() <= MAX_BALL_OFFSET_M) {
+                    return Err(invalid(
+                        keys::BALL_OFFSET,
+                        &v,
+                        &format!("the ball lies at most {MAX_BALL_OFFSET_M} m from the right ankle along each axis"),
+                    ));
+                }
+                xyz
             },
             ball_offset_frame: need(keys::BALL_OFFSET_FRAME)?,
             phase: need(keys::PHASE)?,
@@ -1549,6 +1563,7 @@ mod tests {
         for (key, value, want) in [
             (keys::BALL_OFFSET, "0.2,0", "not three numbers x,y,z"),
             (keys::BALL_OFFSET, "0.2,0,NaN", "not a finite number"),
+            (keys::BALL_OFFSET, "1e30,0,0.065", "at most 2 m"),
             (keys::SENSOR_SAMPLING, "mean", "neither \"latest\" nor \"period-mean\""),
             (keys::FOOT_FORCE_SCALE, "0", "a force scale is > 0 N"),
             (keys::GUARD, "{}", "marta.guard"),

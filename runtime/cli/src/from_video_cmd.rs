@@ -257,6 +257,16 @@ pub fn run(a: FromVideoArgs) -> anyhow::Result<()> {
     if a.out.is_dir() {
         bail!("--out {}: is a folder, not a file to write", a.out.display());
     }
+    // Up front, before the pose model runs: never write over an input.
+    let mut inputs: Vec<(&str, &Path)> = vec![("--config", &a.config)];
+    if let Some(lm) = &a.landmarks {
+        inputs.push(("--landmarks", lm));
+    }
+    if let Some(video) = &a.video {
+        inputs.push(("VIDEO", video));
+        crate::args::refuse_overwrite(("the landmark file", &landmarks_beside(&a.out)), &[("VIDEO", video)])?;
+    }
+    crate::args::refuse_overwrite(("--out", &a.out), &inputs)?;
     // The landmark file: made from the video beside the reference, or given.
     let lm_path = match (&a.video, &a.landmarks) {
         (Some(video), _) => {
