@@ -31,7 +31,7 @@ use marta_config::foot_board::{
 };
 use marta_config::FOOT_SENSOR_COUNT;
 
-use super::stream::{read_some, StreamThread};
+use super::stream::{read_some, sample_fresh, StreamThread};
 use super::{BusName, DriverCause, DriverError};
 use crate::boundary::FootFrame;
 
@@ -122,8 +122,7 @@ impl FootBoardReader {
             }
             out.status.hw_error = f.status.0 & FAULT_FLAGS;
         }
-        out.status.stale = l.at.is_none_or(|t| now.saturating_duration_since(t) > self.stale_after)
-            || l.gap.is_some_and(|g| g > self.stale_after);
+        out.status.stale = !sample_fresh(l.at, l.gap, now, self.stale_after);
         out.status.comm_errors = l.comm_errors;
     }
 

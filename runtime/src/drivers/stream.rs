@@ -6,7 +6,7 @@ use std::io;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// A reader thread with its stop flag.
 pub(crate) struct StreamThread {
@@ -65,5 +65,50 @@ pub(crate) fn read_some<Q: io::Read>(port: &mut Q, buf: &mut [u8], on_error: imp
             std::thread::sleep(Duration::from_millis(10));
             0
         }
+    }
+}
+
+/// Whether a device's latest sample is fresh at `now`: it arrived (`at`) no more than
+/// `window` ago, and came no more than `window` after the sample before it (`gap`; `None`
+/// for the first sample). A device streaming slower than its window is therefore never
+/// fresh, rather than fresh for part of each period, so the guard's staleness fault sees
+/// it. The one rule of the UM7 and foot-board readers.
+pub(crate) fn sample_fresh(at: Option<Instant>, gap: Option<Duration>, now: Instant, window: Duration) -> bool {
+    at.is_some_and(|t| now.saturating_duration_since(t) <= window) && gap.is_none_or(|g| g <= window)
+}
+
+#[cfg(test)]
+mod freshness_tests {
+    use super::*;
+
+    #[test]
+    fn a_device_slower_than_its_window_is_never_fresh() {
+        let window = Duration::from_millis(50);
+        let t0 = Instant::now();
+        let ms = |m: u64| Duration::from_millis(m);
+        // 150 Hz: 6.7 ms between samples; fresh right after one and until the window ends.
+        assert!(sample_fresh(Some(t0), Some(Duration::from_micros(6_667)), t0, window));
+        assert!(sample_fresh(
+            Some(t0),
+            Some(Duration::from_micros(6_667)),
+            t0 + ms(50),
+            window
+        ));
+        assert!(!sample_fresh(
+            Some(t0),
+            Some(Duration::from_micros(6_667)),
+            t0 + ms(51),
+            window
+        ));
+        // 11 Hz: 91 ms between samples. Before, a sample read 0-50 ms after it arrived was
+        // fresh: half of each period. Now none is, even the instant it arrives.
+        assert!(!sample_fresh(Some(t0), Some(ms(91)), t0, window));
+        assert!(!sample_fresh(Some(t0), Some(ms(91)), t0 + ms(10), window));
+        // One late sample (a hiccup) is stale until the next on-time one.
+        assert!(!sample_fresh(Some(t0), Some(ms(60)), t0, window));
+        assert!(sample_fresh(Some(t0 + ms(7)), Some(ms(7)), t0 + ms(8), window));
+        // The first sample has no gap; no sample at all is stale.
+        assert!(sample_fresh(Some(t0), None, t0 + ms(1), window));
+        assert!(!sample_fresh(None, None, t0, window));
     }
 }

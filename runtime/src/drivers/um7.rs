@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 
 use marta_config::config::ImuConfig;
 
-use super::stream::{is_idle, read_some, StreamThread};
+use super::stream::{is_idle, read_some, sample_fresh, StreamThread};
 use super::{BusName, DriverCause, DriverError};
 use crate::boundary::ImuFrame;
 use crate::um7::{self, reg, Parser, RateField, Readings, MAX_PACKET_LEN};
@@ -150,9 +150,7 @@ impl Um7Reader {
     /// not fresh half of the time, so the guard's IMU fault sees it.
     pub fn fill(&self, out: &mut ImuFrame, now: Instant) {
         let l = self.latest.lock().unwrap_or_else(|p| p.into_inner());
-        let fresh =
-            l.at.is_some_and(|t| now.saturating_duration_since(t) <= self.stale_after)
-                && l.gap.is_none_or(|g| g <= self.stale_after);
+        let fresh = sample_fresh(l.at, l.gap, now, self.stale_after);
         if let Some(s) = l.readings.imu_sample() {
             out.specific_force_m_s2 = s.accel_m_s2.map(|v| v as f32);
             out.angular_rate_rad_s = s.gyro_rad_s.map(|v| v as f32);
