@@ -35,6 +35,14 @@ use super::MotionError;
 /// Format tag of the JSON file.
 pub const FORMAT: &str = "marta-reference-motion/1";
 
+/// The shortest step between two frames, s (a tenth of a millisecond: ten times finer than
+/// the physics step, a hundred than any control period).
+pub const MIN_FRAME_STEP_S: f64 = 1e-4;
+
+/// How far a root quaternion's norm may be from 1 (files write 6 or more significant
+/// digits; a normalised quaternion printed with 6 decimals is within 1e-5).
+pub const QUAT_NORM_TOLERANCE: f64 = 1e-3;
+
 /// Longest reference, s (one kick lasts a few seconds; an episode at most 20 s).
 pub const MAX_DURATION_S: f64 = 60.0;
 
@@ -263,6 +271,19 @@ impl ReferenceMotion {
             return Err(bad(format!(
                 "frame times are not strictly increasing at frame {}",
                 i + 1
+            )));
+        }
+        // A step shorter than this is no motion a servo could follow, and it makes every
+        // velocity and interpolation weight meaningless (1e-300 s was accepted).
+        if let Some(i) = frames.windows(2).position(|w| {
+            (w[1].t_s - w[0].t_s)
+                .partial_cmp(&MIN_FRAME_STEP_S)
+                .is_none_or(|o| o.is_lt())
+        }) {
+            return Err(bad(format!(
+                "frames {i} and {} are {} s apart, less than {MIN_FRAME_STEP_S} s",
+                i + 1,
+                frames[i + 1].t_s - frames[i].t_s
             )));
         }
         if let Some((i, what)) = frames
@@ -588,8 +609,18 @@ impl ReferenceMotion {
             };
             let [w, x, y, z] = f.root_quat_wxyz;
             let quat = Quaternion::new(w, x, y, z);
+            // A root rotation is a unit quaternion written to the file's precision; one far
+            // from unit (its norm overflowing, or a value of another field) is a broken file,
+            // not a rotation to normalise.
+            let norm = quat.norm();
+            if !(norm.is_finite() && (norm - 1.0).abs() <= QUAT_NORM_TOLERANCE) {
+                return Err(MotionError::format(
+                    &at,
+                    format!("root quaternion norm {norm} is not 1 (within {QUAT_NORM_TOLERANCE})"),
+                ));
+            }
             // Keep a unit quaternion bit for bit (a JSON round trip is then exact).
-            let rot = if (quat.norm() - 1.0).abs() < 1e-12 {
+            let rot = if (norm - 1.0).abs() < 1e-12 {
                 Unit::new_unchecked(quat)
             } else {
                 Unit::try_new(quat, 1e-9).ok_or_else(|| MotionError::format(&at, "zero root quaternion"))?
