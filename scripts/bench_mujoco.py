@@ -68,7 +68,6 @@ import multiprocessing as mp
 import os
 import pathlib
 import sys
-import tempfile
 import time
 import tomllib
 import xml.etree.ElementTree as ET
@@ -77,6 +76,10 @@ import mujoco
 import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
+# The MJCF import and its edits (collision names, contact groups, pads), the datasheet
+# motor and the geometry helpers are the evaluation world's (tools/mujoco/marta_mujoco.py).
+sys.path.insert(0, str(HERE.parent / "tools" / "mujoco"))
+from marta_mujoco import CONTACT_BITS, Mjcf, fmt, lowest_point, motor_at  # noqa: E402
 REPO = HERE.parent
 DEFAULT_URDF = REPO / "firmware-config" / "urdf" / "marta.urdf"
 DEFAULT_CONFIG = REPO / "firmware-config" / "marta.toml"
@@ -92,21 +95,10 @@ BALL_AHEAD_M = 0.30
 BALL_FRICTION = 0.75  # rapier: average of the ball's 0.6 and the others' 0.9
 BALL_ANKLE_JOINT = "RightAnkleRoll"  # the ball is placed ahead of this joint's child
 ARMATURE = {"MX-64": 0.005, "AX-12": 0.001}  # kg m^2, = sim/src/model.rs
-PAD_THICKNESS_M = 0.004
-PAD_HALF_SIDE_M = 0.006
 PAD_FRICTION = 0.95  # rapier: average of the pad's 1.0 and the ground's 0.9
 FULL_DUTY_COUNTS = 1023.0
 STANDING_DROP_M = 0.05
 SAMPLE_STEPS = 10  # pelvis height and contact count sampled every 10 ms
-
-# Contact filter bits (MuJoCo collides a pair when contype & conaffinity of either
-# way round is non-zero): upper body only with floor/ball, legs also with each other.
-CONTACT_BITS = {
-    "env": (1, 1 | 2 | 4 | 8),  # floor, ball
-    "upper": (2, 0),
-    "left": (4, 8),
-    "right": (8, 4),
-}
 
 SERVO_TICKS = {"MX-64": (4096, 2 * math.pi), "AX-12": (1024, math.radians(300.0))}
 RPM = 2 * math.pi / 60
@@ -114,21 +106,6 @@ RPM = 2 * math.pi / 60
 
 def log(*a):
     print(*a, file=sys.stderr, flush=True)
-
-
-def motor_at(servo, volts):
-    """(stall torque N m, no-load speed rad/s) of firmware-config/src/servo.rs."""
-    if servo == "MX-64":
-        if not 10.0 <= volts <= 14.8:
-            raise ValueError(f"MX-64 at {volts} V is outside 10..14.8 V")
-        t = (volts - 12.0) / (14.8 - 12.0)
-        return 6.0 + t * (7.3 - 6.0), (63.0 + t * (78.0 - 63.0)) * RPM
-    if servo == "AX-12":
-        if not 9.0 <= volts <= 12.0:
-            raise ValueError(f"AX-12 at {volts} V is outside 9..12 V")
-        k = volts / 12.0
-        return 1.5 * k, 59.0 * RPM * k
-    raise ValueError(f"unknown servo {servo!r}")
 
 
 def servo_params(joint, volts):
@@ -144,120 +121,17 @@ def servo_params(joint, volts):
     return {"kp": kp, "kv": tau / w0, "tau_stall": tau, "w0": w0, "volts": volts}
 
 
-def fmt(v):
-    return " ".join(repr(float(x)) for x in v)
-
-
-def load_urdf(urdf_path):
-    """MuJoCo model of the URDF alone, and its MJCF text; geoms named '<link>__c<i>'
-    (the URDF's collision names repeat: 'sole'), and the set of sole geom names."""
-    robot = ET.parse(urdf_path).getroot()
-    soles = set()
-    for link in robot.findall("link"):
-        for i, c in enumerate(link.findall("collision")):
-            name = f"{link.get('name')}__c{i}"
-            if c.get("name") == "sole":
-                soles.add(name)
-            c.set("name", name)
-    ext = ET.Element("mujoco")
-    compiler = ET.SubElement(ext, "compiler", discardvisual="true", fusestatic="false")
-    robot.insert(0, ext)
-    try:
-        model = mujoco.MjModel.from_xml_string(ET.tostring(robot, encoding="unicode"))
-    except ValueError as e:
-        log(f"URDF import failed ({e}); retrying with balanceinertia")
-        compiler.set("balanceinertia", "true")
-        model = mujoco.MjModel.from_xml_string(ET.tostring(robot, encoding="unicode"))
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "marta.xml")
-        mujoco.mj_saveLastXML(path, model)
-        mjcf = pathlib.Path(path).read_text()
-    return model, mjcf, soles
-
-
-def lowest_point(model, data, geom_ids):
-    """Lowest world z over the given geoms (box, sphere, cylinder, capsule)."""
-    zmin = math.inf
-    for g in geom_ids:
-        t, s = model.geom_type[g], model.geom_size[g]
-        r = data.geom_xmat[g].reshape(3, 3)[2]  # world z row: z = p_z + r . local
-        if t == mujoco.mjtGeom.mjGEOM_BOX:
-            ext = abs(r[0]) * s[0] + abs(r[1]) * s[1] + abs(r[2]) * s[2]
-        elif t == mujoco.mjtGeom.mjGEOM_SPHERE:
-            ext = s[0]
-        elif t == mujoco.mjtGeom.mjGEOM_CYLINDER:
-            ext = s[0] * math.sqrt(max(0.0, 1 - r[2] ** 2)) + s[1] * abs(r[2])
-        elif t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-            ext = s[0] + s[1] * abs(r[2])
-        else:
-            raise ValueError(f"geom type {t} not handled")
-        zmin = min(zmin, data.geom_xpos[g][2] - ext)
-    return zmin
-
-
 def build_model(urdf_path, config_path, pads=False, integrator="Euler"):
     """The full MJCF (robot, free root, floor, ball, servos) and a description."""
     cfg = tomllib.loads(pathlib.Path(config_path).read_text())
     volts = {b["name"]: b["supply_voltage_v"] for b in cfg["buses"]}
     joints = cfg["joints"]
-    bare, mjcf, soles = load_urdf(urdf_path)
-    root = ET.fromstring(mjcf)
-    world = root.find("worldbody")
-    bodies = {b.get("name"): b for b in world.iter("body")}
-    jel = {j.get("name"): j for j in world.iter("joint")}
-    geoms = {g.get("name"): g for g in world.iter("geom")}
-    parent_of = {child: b for b in world.iter("body") for child in b}
-    pelvis = world.find("body")  # the URDF root link
-    if pelvis is None or len(world.findall("body")) != 1:
-        raise ValueError("expected one root body in the imported URDF")
-    missing = [j["name"] for j in joints if j["name"] not in jel]
-    if missing:
-        raise ValueError(f"marta.toml joints not in the URDF: {missing}")
-    if len(jel) != len(joints):
-        raise ValueError(f"URDF has {len(jel)} joints, marta.toml {len(joints)}")
-
-    # Contact groups by subtree, as sim/src/model.rs: below LeftLegYaw / RightLegYaw.
-    def subtree(joint_name):
-        return {b.get("name") for b in parent_of[jel[joint_name]].iter("body")}
-
-    left, right = subtree("LeftLegYaw"), subtree("RightLegYaw")
-    for b in world.iter("body"):
-        group = "left" if b.get("name") in left else "right" if b.get("name") in right else "upper"
-        for g in b.findall("geom"):
-            ct, ca = CONTACT_BITS[group]
-            g.set("contype", str(ct))
-            g.set("conaffinity", str(ca))
-            g.set("friction", f"{ROBOT_FRICTION} 0.005 0.0001")
-
+    mjcf = Mjcf(mujoco, urdf_path, retry_balanced=True)
+    mjcf.check_joints(joints)
+    bare, root, world, pelvis, jel = mjcf.bare, mjcf.root, mjcf.world, mjcf.pelvis, mjcf.joints
+    mjcf.set_contacts(ROBOT_FRICTION)
     # Pressure pads (optional): the lowest 4 mm of each sole box becomes 7 pads/foot.
-    npads = 0
-    if pads:
-        sole_z = {}
-        for name in soles:
-            g = geoms[name]
-            size = np.array([float(x) for x in g.get("size").split()])
-            pos = np.array([float(x) for x in (g.get("pos") or "0 0 0").split()])
-            if g.get("type") != "box" or g.get("quat") not in (None, "1 0 0 0"):
-                raise ValueError(f"sole geom {name}: only axis-aligned boxes handled")
-            link = parent_of[g].get("name")
-            sole_z[link] = pos[2] - size[2]
-            size[2] -= 0.5 * PAD_THICKNESS_M
-            pos[2] += 0.5 * PAD_THICKNESS_M
-            g.set("size", fmt(size))
-            g.set("pos", fmt(pos))
-        for board in cfg["foot_boards"]:
-            for s in board["sensors"]:
-                x, y = s["position_m"]
-                b = bodies[s["link"]]
-                ct, ca = CONTACT_BITS["left" if s["link"] in left else "right"]
-                ET.SubElement(
-                    b, "geom", name=f"{s['link']}_pad_{s['name']}", type="box",
-                    size=fmt([PAD_HALF_SIDE_M, PAD_HALF_SIDE_M, 0.5 * PAD_THICKNESS_M]),
-                    pos=fmt([x, y, sole_z[s["link"]] + 0.5 * PAD_THICKNESS_M]),
-                    mass="0", contype=str(ct), conaffinity=str(ca),
-                    friction=f"{PAD_FRICTION} 0.005 0.0001",
-                )
-                npads += 1
+    npads = sum(map(len, mjcf.add_pads(cfg["foot_boards"], PAD_FRICTION))) if pads else 0
 
     # Servos: joint damping (Euler) or actuator bias (implicitfast) for -k w.
     damping_in_actuator = integrator.lower() != "euler"
@@ -292,7 +166,7 @@ def build_model(urdf_path, config_path, pads=False, integrator="Euler"):
         bare_data.qpos[bare.jnt_qposadr[jid]] = goal[mujoco.mj_id2name(bare, mujoco.mjtObj.mjOBJ_JOINT, jid)]
     mujoco.mj_forward(bare, bare_data)
     # (the pads, when added, share the sole plane: the bare soles' bottoms)
-    lift = -lowest_point(bare, bare_data, range(bare.ngeom))
+    lift = -lowest_point(mujoco, bare, bare_data, range(bare.ngeom))
     ankle_body = bare.jnt_bodyid[mujoco.mj_name2id(bare, mujoco.mjtObj.mjOBJ_JOINT, BALL_ANKLE_JOINT)]
     ankle = bare_data.xpos[ankle_body].copy()
     pelvis_pos = np.array([float(x) for x in (pelvis.get("pos") or "0 0 0").split()])

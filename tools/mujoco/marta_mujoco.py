@@ -143,7 +143,7 @@ PAD_NOISE_STD_N = 0.05
 CONTACT_BITS = {"env": (1, 1 | 2 | 4 | 8), "upper": (2, 0), "left": (4, 8), "right": (8, 4)}
 
 
-class WorldError(Exception):
+class WorldError(ValueError):
     """A problem with the model or a request, in one line."""
 
 
@@ -180,6 +180,126 @@ def quat_mul(a, b):
                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
+class Mjcf:
+    """MuJoCo's import of a URDF as editable MJCF, and the edits every Marta model in MuJoCo
+    makes to it (this world's and ``scripts/bench_mujoco.py``'s): collision geoms named
+    ``<link>__c<i>`` (the URDF's repeat: ``sole``), one body per link (no static fusing),
+    visuals dropped. ``retry_balanced`` retries a refused import with ``balanceinertia``."""
+
+    def __init__(self, mujoco, urdf_path, retry_balanced=False):
+        robot = ET.parse(urdf_path).getroot()
+        self.links = [link.get("name") for link in robot.findall("link")]
+        self.soles = set()
+        for link in robot.findall("link"):
+            for i, c in enumerate(link.findall("collision")):
+                name = f"{link.get('name')}__c{i}"
+                if c.get("name") == "sole":
+                    self.soles.add(name)
+                c.set("name", name)
+        ext = ET.Element("mujoco")
+        compiler = ET.SubElement(ext, "compiler", discardvisual="true", fusestatic="false")
+        robot.insert(0, ext)
+        try:
+            self.bare = mujoco.MjModel.from_xml_string(ET.tostring(robot, encoding="unicode"))
+        except ValueError as e:
+            if not retry_balanced:
+                raise WorldError(f"{urdf_path}: MuJoCo's URDF import failed: {e}") from None
+            print(f"URDF import failed ({e}); retrying with balanceinertia", file=sys.stderr)
+            compiler.set("balanceinertia", "true")
+            self.bare = mujoco.MjModel.from_xml_string(ET.tostring(robot, encoding="unicode"))
+        with tempfile.TemporaryDirectory() as tmp:
+            p = os.path.join(tmp, "marta.xml")
+            mujoco.mj_saveLastXML(p, self.bare)
+            self.root = ET.fromstring(pathlib.Path(p).read_text())
+        self.world = self.root.find("worldbody")
+        self.bodies = {b.get("name"): b for b in self.world.iter("body")}
+        self.joints = {j.get("name"): j for j in self.world.iter("joint")}
+        self.geoms = {g.get("name"): g for g in self.world.iter("geom")}
+        self.parent_of = {child: b for b in self.world.iter("body") for child in b}
+        self.pelvis = self.world.find("body")
+        if self.pelvis is None or len(self.world.findall("body")) != 1:
+            raise WorldError(f"{urdf_path}: expected one root link")
+        self.urdf_path = urdf_path
+
+    def check_joints(self, joints):
+        """The URDF has exactly the joints of marta.toml's ``[[joints]]``."""
+        missing = [j["name"] for j in joints if j["name"] not in self.joints]
+        if missing or len(self.joints) != len(joints):
+            raise WorldError(f"{self.urdf_path}: joints differ from marta.toml's (missing {missing})")
+
+    def set_contacts(self, friction):
+        """Contact groups by subtree (below LeftLegYaw / RightLegYaw: each leg also collides
+        with the other; the upper body only with the floor and the ball) and the robot's
+        friction on every geom. Returns the two legs' body names."""
+        def subtree(joint_name):
+            return {b.get("name") for b in self.parent_of[self.joints[joint_name]].iter("body")}
+
+        self.left, self.right = subtree("LeftLegYaw"), subtree("RightLegYaw")
+        for b in self.world.iter("body"):
+            name = b.get("name")
+            group = "left" if name in self.left else "right" if name in self.right else "upper"
+            for g in b.findall("geom"):
+                ct, ca = CONTACT_BITS[group]
+                g.set("contype", str(ct))
+                g.set("conaffinity", str(ca))
+                g.set("friction", f"{friction} 0.005 0.0001")
+        return self.left, self.right
+
+    def add_pads(self, foot_boards, friction):
+        """The seven pads a foot of ``[[foot_boards]]``: each sole box shortened from below by
+        ``PAD_THICKNESS_M``, the pads (``PAD_HALF_SIDE_M`` squares) in the gap where the toml
+        puts them. Call after ``set_contacts``. Returns the pad geom names, ``[left, right]``."""
+        sole_z = {}
+        for name in self.soles:
+            g = self.geoms[name]
+            size = np.array([float(x) for x in g.get("size").split()])
+            pos = np.array([float(x) for x in (g.get("pos") or "0 0 0").split()])
+            if g.get("type") != "box" or g.get("quat") not in (None, "1 0 0 0"):
+                raise WorldError(f"{self.urdf_path}: sole {name} is not an axis-aligned box")
+            sole_z[self.parent_of[g].get("name")] = pos[2] - size[2]
+            size[2] -= 0.5 * PAD_THICKNESS_M
+            pos[2] += 0.5 * PAD_THICKNESS_M
+            g.set("size", fmt(size))
+            g.set("pos", fmt(pos))
+        names = [[], []]
+        for board in foot_boards:
+            side = 0 if board["side"] == "left" else 1
+            for s in board["sensors"]:
+                x, y = s["position_m"]
+                if s["link"] not in sole_z:
+                    raise WorldError(f"pad {s['name']}: link {s['link']} has no sole box")
+                ct, ca = CONTACT_BITS["left" if s["link"] in self.left else "right"]
+                name = f"pad_{board['side']}_{s['name']}"
+                ET.SubElement(
+                    self.bodies[s["link"]], "geom", name=name, type="box",
+                    size=fmt([PAD_HALF_SIDE_M, PAD_HALF_SIDE_M, 0.5 * PAD_THICKNESS_M]),
+                    pos=fmt([x, y, sole_z[s["link"]] + 0.5 * PAD_THICKNESS_M]), mass="0",
+                    contype=str(ct), conaffinity=str(ca), friction=f"{friction} 0.005 0.0001",
+                )
+                names[side].append(name)
+        return names
+
+
+def lowest_point(mujoco, model, data, geom_ids):
+    """Lowest world z over the given geoms (box, sphere, cylinder, capsule)."""
+    zmin = math.inf
+    for g in geom_ids:
+        t, s = model.geom_type[g], model.geom_size[g]
+        r = data.geom_xmat[g].reshape(3, 3)[2]  # world z row: z = p_z + r . local
+        if t == mujoco.mjtGeom.mjGEOM_BOX:
+            ext = abs(r[0]) * s[0] + abs(r[1]) * s[1] + abs(r[2]) * s[2]
+        elif t == mujoco.mjtGeom.mjGEOM_SPHERE:
+            ext = s[0]
+        elif t == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            ext = s[0] * math.sqrt(max(0.0, 1 - r[2] ** 2)) + s[1] * abs(r[2])
+        elif t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            ext = s[0] + s[1] * abs(r[2])
+        else:
+            raise WorldError(f"geom type {t} not handled")
+        zmin = min(zmin, data.geom_xpos[g][2] - ext)
+    return zmin
+
+
 class Model:
     """The MJCF of the URDF and the toml, and what the world needs to know about it."""
 
@@ -193,79 +313,12 @@ class Model:
             urdf_path = config_path.parent / self.cfg["robot"]["urdf"]
         self.joints = self.cfg["joints"]
         volts = {b["name"]: b["supply_voltage_v"] for b in self.cfg["buses"]}
-        robot = ET.parse(urdf_path).getroot()
-        self.links = [link.get("name") for link in robot.findall("link")]
-        soles = set()
-        for link in robot.findall("link"):
-            for i, c in enumerate(link.findall("collision")):
-                name = f"{link.get('name')}__c{i}"
-                if c.get("name") == "sole":
-                    soles.add(name)
-                c.set("name", name)
-        ext = ET.Element("mujoco")
-        ET.SubElement(ext, "compiler", discardvisual="true", fusestatic="false")
-        robot.insert(0, ext)
-        try:
-            bare = mujoco.MjModel.from_xml_string(ET.tostring(robot, encoding="unicode"))
-        except ValueError as e:
-            raise WorldError(f"{urdf_path}: MuJoCo's URDF import failed: {e}") from None
-        with tempfile.TemporaryDirectory() as tmp:
-            p = os.path.join(tmp, "marta.xml")
-            mujoco.mj_saveLastXML(p, bare)
-            root = ET.fromstring(pathlib.Path(p).read_text())
-        world = root.find("worldbody")
-        bodies = {b.get("name"): b for b in world.iter("body")}
-        jel = {j.get("name"): j for j in world.iter("joint")}
-        geoms = {g.get("name"): g for g in world.iter("geom")}
-        parent_of = {child: b for b in world.iter("body") for child in b}
-        pelvis = world.find("body")
-        if pelvis is None or len(world.findall("body")) != 1:
-            raise WorldError(f"{urdf_path}: expected one root link")
-        missing = [j["name"] for j in self.joints if j["name"] not in jel]
-        if missing or len(jel) != len(self.joints):
-            raise WorldError(f"{urdf_path}: joints differ from marta.toml's (missing {missing})")
-
-        def subtree(joint_name):
-            return {b.get("name") for b in parent_of[jel[joint_name]].iter("body")}
-
-        left, right = subtree("LeftLegYaw"), subtree("RightLegYaw")
-        for b in world.iter("body"):
-            group = "left" if b.get("name") in left else "right" if b.get("name") in right else "upper"
-            for g in b.findall("geom"):
-                ct, ca = CONTACT_BITS[group]
-                g.set("contype", str(ct))
-                g.set("conaffinity", str(ca))
-                g.set("friction", f"{ROBOT_FRICTION} 0.005 0.0001")
-
-        # The pads: the sole box shortened from below, the pads in the gap.
-        sole_z = {}
-        for name in soles:
-            g = geoms[name]
-            size = np.array([float(x) for x in g.get("size").split()])
-            pos = np.array([float(x) for x in (g.get("pos") or "0 0 0").split()])
-            if g.get("type") != "box" or g.get("quat") not in (None, "1 0 0 0"):
-                raise WorldError(f"{urdf_path}: sole {name} is not an axis-aligned box")
-            sole_z[parent_of[g].get("name")] = pos[2] - size[2]
-            size[2] -= 0.5 * PAD_THICKNESS_M
-            pos[2] += 0.5 * PAD_THICKNESS_M
-            g.set("size", fmt(size))
-            g.set("pos", fmt(pos))
-        self.pad_names = [[], []]
-        for board in self.cfg["foot_boards"]:
-            side = 0 if board["side"] == "left" else 1
-            for s in board["sensors"]:
-                x, y = s["position_m"]
-                if s["link"] not in sole_z:
-                    raise WorldError(f"pad {s['name']}: link {s['link']} has no sole box")
-                ct, ca = CONTACT_BITS["left" if s["link"] in left else "right"]
-                name = f"pad_{board['side']}_{s['name']}"
-                ET.SubElement(
-                    bodies[s["link"]], "geom", name=name, type="box",
-                    size=fmt([PAD_HALF_SIDE_M, PAD_HALF_SIDE_M, 0.5 * PAD_THICKNESS_M]),
-                    pos=fmt([x, y, sole_z[s["link"]] + 0.5 * PAD_THICKNESS_M]), mass="0",
-                    contype=str(ct), conaffinity=str(ca), friction=f"{ROBOT_FRICTION} 0.005 0.0001",
-                )
-                self.pad_names[side].append(name)
+        mjcf = Mjcf(mujoco, urdf_path)
+        mjcf.check_joints(self.joints)
+        mjcf.set_contacts(ROBOT_FRICTION)
+        self.pad_names = mjcf.add_pads(self.cfg["foot_boards"], ROBOT_FRICTION)
+        self.links = mjcf.links
+        root, world, bodies, jel, pelvis = mjcf.root, mjcf.world, mjcf.bodies, mjcf.joints, mjcf.pelvis
 
         # Joints: armature, no actuator (the servo torque is applied as qfrc_applied).
         self.servo = []
@@ -321,6 +374,7 @@ class Model:
         self.joint_vadr = np.array([m.jnt_dofadr[mujoco.mj_name2id(m, ob.mjOBJ_JOINT, j["name"])] for j in self.joints])
         self.body_of = {n: mujoco.mj_name2id(m, ob.mjOBJ_BODY, n) for n in self.links}
         self.pad_ids = [[mujoco.mj_name2id(m, ob.mjOBJ_GEOM, n) for n in side] for side in self.pad_names]
+        self.pad_index = {g: (s, k) for s, side in enumerate(self.pad_ids) for k, g in enumerate(side)}
         self.ball_geom = mujoco.mj_name2id(m, ob.mjOBJ_GEOM, "ball")
         self.ball_body = mujoco.mj_name2id(m, ob.mjOBJ_BODY, "ball")
         self.ball_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, ob.mjOBJ_JOINT, "ball")]
@@ -448,7 +502,7 @@ class World:
         self.d.qpos[0:7] = [0, 0, 0, 1, 0, 0, 0]
         self.d.qpos[M.ball_qadr:M.ball_qadr + 7] = [5, 0, BALL_RADIUS_M, 1, 0, 0, 0]
         mj.mj_kinematics(m, self.d)
-        lowest = min(self._lowest_corner(g) for side in M.pad_ids for g in side)
+        lowest = lowest_point(mj, m, self.d, [g for side in M.pad_ids for g in side])
         self.d.qpos[2] = -lowest
         mj.mj_kinematics(m, self.d)
         ankle = self.d.xpos[M.right_ankle_body].copy()
@@ -493,11 +547,6 @@ class World:
         self.torso = M.body_of.get("torso")
         return {"ok": True, "t_ns": 0, "dt_ns": round(TIMESTEP_S * 1e9), "links": len(M.links),
                 "ball_radius_m": BALL_RADIUS_M}
-
-    def _lowest_corner(self, g: int) -> float:
-        size = self.m.geom_size[g]
-        r = self.d.geom_xmat[g].reshape(3, 3)[2]
-        return self.d.geom_xpos[g][2] - (abs(r[0]) * size[0] + abs(r[1]) * size[1] + abs(r[2]) * size[2])
 
     def write(self, q) -> dict:
         q = np.array([math.nan if v is None else v for v in q], dtype=float)
@@ -603,7 +652,7 @@ class World:
     def _pad_forces(self):
         mj, m, d = self.mj, self.m, self.d
         out = np.zeros((2, len(self.M.pad_ids[0])))
-        index = {g: (s, k) for s, side in enumerate(self.M.pad_ids) for k, g in enumerate(side)}
+        index = self.M.pad_index
         f6 = np.zeros(6)
         for c in range(d.ncon):
             con = d.contact[c]
@@ -619,7 +668,7 @@ class World:
         q, w = self._q(), self._w()
         pos = self.from_ticks(self.ticks(q))
         vel = np.rint(w / self.speed_unit) * self.speed_unit
-        load = self.tau_acc / max(self.acc_steps, 1) if self.acc_steps else self._servo_torque_peek()
+        load = self.tau_acc / self.acc_steps if self.acc_steps else np.zeros(self.n)
         self.tau_acc = np.zeros(self.n)
         self.acc_steps = 0
         acc, gyro, qi = self.imu
@@ -644,9 +693,6 @@ class World:
             "truth": {"links": links, "q": q.tolist(), "ball": ball, "ball_velocity_m_s": ball_vel.tolist(),
                       "foot_ball_m": max(dist, 0.0)},
         }
-
-    def _servo_torque_peek(self):
-        return np.zeros(self.n)
 
 
 def serve(args) -> int:
