@@ -7,63 +7,43 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v python3 >/dev/null || { echo "python3 not found" >&2; exit 1; }
-# The pose extractor's environment (.venv-pose, requirements-pose.txt: mediapipe, opencv,
-# scipy, matplotlib; `marta motion from-video` runs tools/pose from it). Same stamping as
-# .venv (.venv-pose/.requirements.sha256): reinstalled only when requirements-pose.txt
-# changed. `setup-python.sh --pose` makes only this one (scripts/test.sh, before the Rust
-# tests: the CLI tests of `marta motion from-video` run the extractor).
-setup_pose() {
-  if [ ! -x .venv-pose/bin/python ]; then
-    echo "setup-python: creating .venv-pose" >&2
-    python3 -m venv .venv-pose
+# setup_venv DIR REQUIREMENTS [NOTE]: create DIR (a venv) if missing and install the pinned
+# REQUIREMENTS into it, only when they changed since its last successful install (stamp
+# DIR/.requirements.sha256).
+setup_venv() {
+  local dir=$1 reqs=$2 note=${3:-}
+  if [ ! -x "$dir/bin/python" ]; then
+    echo "setup-python: creating $dir" >&2
+    python3 -m venv "$dir"
   fi
-  want_pose=$(sha256sum requirements-pose.txt | cut -d' ' -f1)
-  have_pose=$(cat .venv-pose/.requirements.sha256 2>/dev/null || true)
-  if [ "$want_pose" != "$have_pose" ]; then
-    echo "setup-python: installing requirements-pose.txt into .venv-pose" >&2
-    .venv-pose/bin/python -m pip install --quiet --upgrade pip
-    .venv-pose/bin/python -m pip install --quiet -r requirements-pose.txt
-    echo "$want_pose" > .venv-pose/.requirements.sha256
+  local want have
+  want=$(sha256sum "$reqs" | cut -d' ' -f1)
+  have=$(cat "$dir/.requirements.sha256" 2>/dev/null || true)
+  if [ "$want" != "$have" ]; then
+    echo "setup-python: installing $reqs into $dir$note" >&2
+    "$dir/bin/python" -m pip install --quiet --upgrade pip
+    "$dir/bin/python" -m pip install --quiet -r "$reqs"
+    echo "$want" > "$dir/.requirements.sha256"
   fi
 }
+# The pose extractor's environment (.venv-pose, requirements-pose.txt: mediapipe, opencv,
+# scipy, matplotlib; `marta motion from-video` runs tools/pose from it).
+# `setup-python.sh --pose` makes only this one (scripts/test.sh, before the Rust tests: the
+# CLI tests of `marta motion from-video` run the extractor).
+setup_pose() { setup_venv .venv-pose requirements-pose.txt; }
 # The MuJoCo environment (.venv-mujoco, requirements-mujoco.txt: mujoco, numpy; `marta eval
 # --engine mujoco` and `marta bench sim --mujoco` run tools/mujoco and scripts/bench_mujoco.py
-# from it). Same stamping. `setup-python.sh --mujoco` makes only this one.
-setup_mujoco() {
-  if [ ! -x .venv-mujoco/bin/python ]; then
-    echo "setup-python: creating .venv-mujoco" >&2
-    python3 -m venv .venv-mujoco
-  fi
-  want_mj=$(sha256sum requirements-mujoco.txt | cut -d' ' -f1)
-  have_mj=$(cat .venv-mujoco/.requirements.sha256 2>/dev/null || true)
-  if [ "$want_mj" != "$have_mj" ]; then
-    echo "setup-python: installing requirements-mujoco.txt into .venv-mujoco" >&2
-    .venv-mujoco/bin/python -m pip install --quiet --upgrade pip
-    .venv-mujoco/bin/python -m pip install --quiet -r requirements-mujoco.txt
-    echo "$want_mj" > .venv-mujoco/.requirements.sha256
-  fi
-}
+# from it). `setup-python.sh --mujoco` makes only this one.
+setup_mujoco() { setup_venv .venv-mujoco requirements-mujoco.txt; }
 if [ "${1:-}" = "--pose" ]; then
   setup_pose
-setup_mujoco
   exit 0
 fi
 if [ "${1:-}" = "--mujoco" ]; then
   setup_mujoco
   exit 0
 fi
-if [ ! -x .venv/bin/python ]; then
-  echo "setup-python: creating .venv" >&2
-  python3 -m venv .venv
-fi
-want=$(sha256sum requirements.txt | cut -d' ' -f1)
-have=$(cat .venv/.requirements.sha256 2>/dev/null || true)
-if [ "$want" != "$have" ]; then
-  echo "setup-python: installing requirements.txt into .venv (first time can take minutes)" >&2
-  .venv/bin/python -m pip install --quiet --upgrade pip
-  .venv/bin/python -m pip install --quiet -r requirements.txt
-  echo "$want" > .venv/.requirements.sha256
-fi
+setup_venv .venv requirements.txt " (first time can take minutes)"
 # The simulator's Python binding (sim/python: marta_sim, its Gymnasium environments), built
 # in release into .venv. Skipped when the sources it is built from (the manifests and
 # lock, firmware-config, runtime/src, sim, the binding's Rust and Python files; tests
