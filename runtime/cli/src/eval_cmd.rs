@@ -16,8 +16,8 @@ use marta_runtime::recorder::{LogHeader, Record, Recorder};
 use marta_sim::env::HIT_DISPLACEMENT_M;
 use marta_sim::eval::mujoco::{DTerm, MujocoSettings};
 use marta_sim::eval::{
-    aggregate, check_clip, mean_std, run_episodes_recorded, single_support, Aggregate, Engine, EpisodeMetrics,
-    EpisodeRecorder, EvalSetup, PushSpec, Track,
+    aggregate, check_clip, mean_std, run_episodes_recorded, Aggregate, Engine, EpisodeMetrics, EpisodeRecorder,
+    EvalSetup, PushSpec, Track,
 };
 use marta_sim::eval_support::EvalProbe;
 use marta_sim::model::RobotModel;
@@ -379,14 +379,15 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         EngineArg::Rapier => Engine::Rapier,
         EngineArg::Mujoco => Engine::Mujoco(mujoco_settings(&a)?),
     };
-    let push = a.push.map(|impulse_n_s| PushSpec { impulse_n_s });
-    if push.is_some() {
-        ensure!(
-            single_support(&reference).is_some(),
-            "--push: the reference {} never lifts its kicking foot: there is no single support to push in",
-            reference_path.display()
-        );
-    }
+    let push = match a.push {
+        None => None,
+        Some(impulse_n_s) => Some(PushSpec::in_single_support(impulse_n_s, &reference).with_context(|| {
+            format!(
+                "--push: the reference {} never lifts its kicking foot: there is no single support to push in",
+                reference_path.display()
+            )
+        })?),
+    };
     let model = Arc::new(RobotModel::new(&cfg)?);
     let probe = EvalProbe::new(&cfg, &model)?;
     let setup = EvalSetup {

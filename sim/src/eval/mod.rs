@@ -95,6 +95,16 @@ impl Engine {
 pub struct PushSpec {
     /// Impulse, N s.
     pub impulse_n_s: f64,
+    /// The reference's single support, `(first, last)` clip time, s ([`single_support`]).
+    pub window_s: (f64, f64),
+}
+
+impl PushSpec {
+    /// A push of `impulse_n_s` in `reference`'s single support; `None` when its kicking
+    /// foot never leaves the ground (nowhere to push).
+    pub fn in_single_support(impulse_n_s: f64, reference: &ReferenceMotion) -> Option<Self> {
+        single_support(reference).map(|window_s| PushSpec { impulse_n_s, window_s })
+    }
 }
 
 /// One episode's push, as applied (in the episode's JSON).
@@ -224,10 +234,11 @@ pub fn single_support(reference: &ReferenceMotion) -> Option<(f64, f64)> {
 
 /// Episode `seed`'s push: a direction and an instant of the single support, drawn from
 /// the seed alone (the same in both engines).
-pub fn draw_push(spec: &PushSpec, window: (f64, f64), seed: u64, clip_start_s: f64) -> AppliedPush {
+pub fn draw_push(spec: &PushSpec, seed: u64, clip_start_s: f64) -> AppliedPush {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
-    let clip_t_s = window.0 + (window.1 - window.0) * rng.random::<f64>();
+    let (first, last) = spec.window_s;
+    let clip_t_s = first + (last - first) * rng.random::<f64>();
     let direction_rad = std::f64::consts::TAU * rng.random::<f64>();
     AppliedPush {
         impulse_n_s: spec.impulse_n_s,
@@ -504,16 +515,7 @@ fn episode_in(
         .randomize
         .as_ref()
         .map(|r| Randomization::sample(r, seed, s.model.links.len()));
-    let push = match (&s.push, single_support(s.reference)) {
-        (Some(p), Some(w)) => Some(draw_push(p, w, seed, s.lc.ramp_s)),
-        (Some(_), None) => {
-            return Err(EvalError::Mismatch(format!(
-                "--push: the reference {} never lifts its kicking foot (no single support to push in)",
-                s.reference.meta.clip_id
-            )))
-        }
-        (None, _) => None,
-    };
+    let push = s.push.as_ref().map(|p| draw_push(p, seed, s.lc.ramp_s));
     let cycles = (s.lc.ramp_s + s.lc.settle_s + s.lc.hold_s) / s.period_s + s.lc.kick_ns as f64 * 1e-9 / s.period_s;
     let (start, samples, outcome) = match server {
         None => {

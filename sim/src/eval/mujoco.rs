@@ -277,7 +277,6 @@ pub struct EpisodeWorld<'a> {
 
 #[derive(Deserialize)]
 struct Reset {
-    dt_ns: u64,
     ball_radius_m: f64,
 }
 
@@ -330,7 +329,6 @@ pub struct MujocoRobot<'s> {
     server: &'s mut MujocoServer,
     probe: &'s EvalProbe,
     t_ns: u64,
-    dt_ns: u64,
     ball_radius_m: f64,
     truth: Option<Truth>,
     links: usize,
@@ -367,7 +365,6 @@ impl<'s> MujocoRobot<'s> {
             server,
             probe,
             t_ns: 0,
-            dt_ns: r.dt_ns,
             ball_radius_m: r.ball_radius_m,
             truth: None,
             links: model.links.len(),
@@ -377,11 +374,6 @@ impl<'s> MujocoRobot<'s> {
         let mut frame = SensorFrame::default();
         robot.read_into(&mut frame)?;
         Ok(robot)
-    }
-
-    /// The physics step, ns.
-    pub fn dt_ns(&self) -> u64 {
-        self.dt_ns
     }
 
     fn read_into(&mut self, frame: &mut SensorFrame) -> Result<Snapshot, MujocoError> {
@@ -429,10 +421,9 @@ impl Robot for MujocoRobot<'_> {
     }
 
     fn write(&mut self, targets: &JointTargets) -> Result<(), MujocoError> {
-        let q: Vec<f64> = targets.position_rad.iter().map(|&v| f64::from(v)).collect();
-        // NaN is not JSON: the world keeps the old goal for a non-finite one, as the
-        // simulated servo does (the guard never lets one through).
-        let q: Vec<Option<f64>> = q.into_iter().map(|v| v.is_finite().then_some(v)).collect();
+        // NaN is not JSON (null instead): the world keeps the old goal for a non-finite one,
+        // as the simulated servo does (the guard never lets one through).
+        let q = targets.position_rad.map(|v| v.is_finite().then_some(f64::from(v)));
         self.server
             .call::<Ack>("write", &json!({"op": "write", "q": q}))
             .map(|_| ())
