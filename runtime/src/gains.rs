@@ -221,14 +221,13 @@ impl GainProfile {
         Ok(())
     }
 
-    /// What the buses of `cfg` cannot take of this schedule, found before torque is on: a
-    /// D gain other than the configured one for a servo on a Protocol 2.0 bus (the 2.0 D
-    /// gain has no known scale from the 1.0 register the schedule is written in, so the
-    /// driver refuses that write; refused here, a kick never stops at its first gain
-    /// change). `None` when every phase can be written.
-    /// It also holds every phase to the `[safety]` caps of `marta.toml`
-    /// (`mx64_max_p_gain`, `mx64_max_d_gain`).
-    pub fn bus_problem(&self, cfg: &RobotConfig) -> Option<String> {
+    /// What the servos of `cfg` may not take of this schedule, found before torque is on:
+    /// a P or D above the `[safety]` caps of `marta.toml` (`mx64_max_p_gain`,
+    /// `mx64_max_d_gain`), or a D gain other than the configured one for a servo on a
+    /// Protocol 2.0 bus (the 2.0 D gain has no known scale from the 1.0 register the
+    /// schedule is written in, so the driver refuses that write; refused here, a kick never
+    /// stops at its first gain change). `None` when every phase can be written.
+    pub fn servo_problem(&self, cfg: &RobotConfig) -> Option<String> {
         let configured = configured_d_gains(cfg);
         let caps = (cfg.safety.mx64_max_p_gain, cfg.safety.mx64_max_d_gain);
         for phase in &self.phases {

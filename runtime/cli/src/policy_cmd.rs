@@ -145,7 +145,7 @@ fn load_policy_file(
     let expected = expected_for_file(cfg, rate_hz, path, &bytes)?;
     let policy = Policy::from_bytes(path, &bytes, &expected)?;
     // What the buses cannot take, before any run turns torque on.
-    if let Some(problem) = policy.contract().gains_for(cfg).bus_problem(cfg) {
+    if let Some(problem) = policy.contract().gains_for(cfg).servo_problem(cfg) {
         anyhow::bail!("policy {}: {problem}", path.display());
     }
     Ok(LoadedPolicy {
