@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use marta_config::{RobotConfig, JOINT_COUNT};
 use marta_runtime::boundary::{JointTargets, Robot, SensorFrame};
-use marta_sim::robot::GRAVITY;
+use marta_sim::robot::{JointState, GRAVITY};
 use marta_sim::stand::stand;
 use marta_sim::{SimConfig, SimRobot};
 
@@ -31,25 +31,37 @@ fn holds_the_neutral_pose_for_30_seconds() {
     assert!(f[2] / norm > 0.999, "specific force not pointing up: {f:?}");
 }
 
-/// Drive one joint with a step goal and check every physics step.
-fn step_response(joint: &str, goal: f64, steps: usize) -> (f64, f64, f64, f64) {
+/// Drive one joint from the neutral pose with a step goal in the world `sim`: its true
+/// state after every physics step.
+fn step_trace(joint: &str, goal: f64, steps: usize, sim: SimConfig) -> Vec<JointState> {
     let cfg = config();
     let j = cfg.joint_index(joint).unwrap();
-    let mut robot = SimRobot::new(cfg.clone(), SimConfig::noiseless()).unwrap();
+    let mut robot = SimRobot::new(cfg.clone(), sim).unwrap();
     robot.enable(true).unwrap();
     let mut q = cfg.neutral_pose();
     q[j] = goal;
     robot.write(&JointTargets::from_pose(&q)).unwrap();
-    let (mut max_speed, mut max_torque, mut min_angle, mut max_angle) = (0.0f64, 0.0f64, f64::MAX, f64::MIN);
-    for _ in 0..steps {
-        robot.step().unwrap();
-        let s = robot.joint_state(j);
-        max_speed = max_speed.max(s.velocity.abs());
-        max_torque = max_torque.max(s.torque.abs());
-        min_angle = min_angle.min(s.angle);
-        max_angle = max_angle.max(s.angle);
-    }
-    (max_speed, max_torque, min_angle, max_angle)
+    (0..steps)
+        .map(|_| {
+            robot.step().unwrap();
+            robot.joint_state(j)
+        })
+        .collect()
+}
+
+/// Drive one joint with a step goal and check every physics step.
+fn step_response(joint: &str, goal: f64, steps: usize) -> (f64, f64, f64, f64) {
+    step_trace(joint, goal, steps, SimConfig::noiseless()).iter().fold(
+        (0.0f64, 0.0f64, f64::MAX, f64::MIN),
+        |(speed, torque, lo, hi), s| {
+            (
+                speed.max(s.velocity.abs()),
+                torque.max(s.torque.abs()),
+                lo.min(s.angle),
+                hi.max(s.angle),
+            )
+        },
+    )
 }
 
 #[test]
@@ -287,27 +299,16 @@ fn a_joint_moves_its_child_side_and_nothing_else() {
 fn the_knee_steps_20_degrees_no_faster_than_its_no_load_speed() {
     let cfg = config();
     let j = cfg.joint_index("LeftKneePitch").unwrap();
-    let mut robot = SimRobot::new(
-        cfg.clone(),
-        SimConfig {
-            hang_pelvis: true,
-            ..SimConfig::noiseless()
-        },
-    )
-    .unwrap();
-    robot.enable(true).unwrap();
-    let mut q = cfg.neutral_pose();
-    let q0 = q[j];
+    let q0 = cfg.neutral_pose()[j];
     let step = 20f64.to_radians();
-    q[j] = q0 + step;
-    robot.write(&JointTargets::from_pose(&q)).unwrap();
-    let (mut angles, mut peak) = (Vec::with_capacity(1000), 0.0f64);
-    for _ in 0..1000 {
-        robot.step().unwrap();
-        let s = robot.joint_state(j);
-        peak = peak.max(s.velocity.abs());
-        angles.push(s.angle);
-    }
+    let goal = q0 + step;
+    let hung = SimConfig {
+        hang_pelvis: true,
+        ..SimConfig::noiseless()
+    };
+    let trace = step_trace("LeftKneePitch", goal, 1000, hung);
+    let peak = trace.iter().map(|s| s.velocity.abs()).fold(0.0f64, f64::max);
+    let angles: Vec<f64> = trace.iter().map(|s| s.angle).collect();
     let w0 = cfg.joints[j].motor.no_load_speed_rad_s;
     let end = angles[angles.len() - 1];
     let travel = end - angles[0].min(q0);
@@ -316,7 +317,7 @@ fn the_knee_steps_20_degrees_no_faster_than_its_no_load_speed() {
         .position(|a| a - q0 >= 0.9 * (end - q0))
         .map(|k| (k + 1) as f64 * 1e-3)
         .unwrap();
-    let error = (end - q[j]).to_degrees();
+    let error = (end - goal).to_degrees();
     eprintln!(
         "knee step 20 deg, hung: t90 {t90:.3} s (of the travel to {:.2} deg), peak {peak:.3} rad/s (no-load {w0:.3}), final error {error:.2} deg",
         (end - q0).to_degrees()
